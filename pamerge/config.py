@@ -1,0 +1,339 @@
+"""Frozen, validated configuration for every part of pamerge.
+
+The numbers of the paper live here and nowhere else:
+
+* :class:`ScenarioConfig` -- Table II (vehicle generation) plus the road geometry, the action set,
+  the window ``w`` and the simulation step.
+* :class:`RewardWeights` -- Table III, the coefficients ``c1 .. c8`` of the 8 reward terms.
+* :class:`ModelConfig` -- sizes of the partial-attention utility network and the QMIX mixer.
+* :class:`TrainConfig` -- Table I (optimiser, batch, gamma, epsilon schedule, replay size, ...).
+
+A :class:`Preset` bundles the four; ``PRESETS`` holds ``tiny`` (CI and notebooks), ``small``
+(a laptop in minutes) and ``paper`` (the paper's scale). Every value is checked when the object is
+built: a bad one raises ``ValueError`` naming the field, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "ACCELERATIONS",
+    "BACKENDS",
+    "ScenarioConfig",
+    "RewardWeights",
+    "ModelConfig",
+    "TrainConfig",
+    "Preset",
+    "PRESETS",
+    "get_preset",
+]
+
+#: The paper's action set (Table I): accelerations in m/s^2, one per ``Discrete(9)`` action.
+ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 6.0)
+
+#: Simulators that can run the merge.
+BACKENDS: tuple[str, ...] = ("sumo", "highway")
+
+
+def _fail(owner: object, name: str, value: Any, allowed: str) -> None:
+    raise ValueError(f"{type(owner).__name__}.{name} = {value!r} is invalid: {allowed}")
+
+
+def _check_numbers(obj: object) -> None:
+    """Reject NaN/inf in any float field (or float inside a tuple field)."""
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        value = getattr(obj, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        for item in items:
+            if isinstance(item, bool):
+                continue
+            if isinstance(item, (int, float)) and not math.isfinite(item):
+                _fail(obj, f.name, value, "must be a finite number")
+
+
+def _positive(obj: object, name: str, *, allow_zero: bool = False) -> None:
+    value = getattr(obj, name)
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        _fail(obj, name, value, "must be a number")
+    if value < 0 or (value == 0 and not allow_zero):
+        _fail(obj, name, value, "must be >= 0" if allow_zero else "must be > 0")
+
+
+def _integer(obj: object, name: str, lo: int, hi: int | None = None) -> None:
+    value = getattr(obj, name)
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        _fail(obj, name, value, f"must be an integer {rng}")
+
+
+def _interval(obj: object, name: str, lo: float = 0.0) -> None:
+    value = getattr(obj, name)
+    if not (isinstance(value, tuple) and len(value) == 2) or not lo <= value[0] <= value[1]:
+        _fail(obj, name, value, f"must be a pair (low, high) with {lo} <= low <= high")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The merge scenario: Table II, the geometry, the action set and the time base.
+
+    Positions are in metres in one frame: the highway runs along +x from x = 0 to
+    ``highway_length``, lane 0 (the right lane) centred on y = 0 and lane 1 above it; the merge road
+    comes in from below and joins lane 0 at x = ``merge_position``.
+    """
+
+    n_vehicles: int = 16
+    """N, the number of vehicles (= agents) per episode (Table II: 16)."""
+    p_ramp: float = 0.5
+    """Probability that a vehicle takes route M (the merge road) rather than HW (Table II: 0.5)."""
+    depart_max: float = 100.0
+    """Departure times are Uniform[0, depart_max] s (Table II: 100 s)."""
+    v0_highway: tuple[float, float] = (7.0, 10.0)
+    """Initial speed of HW vehicles, Uniform[low, high] m/s (Table II)."""
+    v0_ramp: tuple[float, float] = (4.0, 8.0)
+    """Initial speed of M vehicles, Uniform[low, high] m/s (Table II)."""
+    vehicle_length: float = 5.0
+    """Vehicle length, m (Table II)."""
+    vehicle_width: float = 1.8
+    """Vehicle width, m (SUMO's passenger default; used for drawing and highway-env collisions)."""
+    highway_length: float = 400.0
+    """Length of the highway, m (paper: 400 m)."""
+    highway_lanes: int = 2
+    """Lanes on the highway (paper: 2). HW vehicles start in one of them uniformly at random."""
+    lane_width: float = 3.2
+    """Lane width, m (SUMO default)."""
+    ramp_length: float = 100.0
+    """Length of the merge road, m (paper: 100 m)."""
+    merge_position: float = 200.0
+    """x where the merge road joins highway lane 0, m (not given by the paper; 200 leaves room after)."""
+    ramp_angle: float = 15.0
+    """Angle between the merge road and the highway, degrees."""
+    window: int = 9
+    """w: each information state holds the last w + 1 kinematic states of two neighbours (paper: 9)."""
+    step_length: float = 0.1
+    """Simulation step and decision interval, s (paper: 0.1 s)."""
+    max_steps: int = 1000
+    """Episode length cap in steps (paper: 1000)."""
+    accelerations: tuple[float, ...] = ACCELERATIONS
+    """The discrete action set, m/s^2 (paper: 9 values from -6 to 6)."""
+    v_desired: float = 15.0
+    """Desired speed of every vehicle, m/s (the paper leaves it open). Also the IDM desired speed."""
+    v_min: float = 2.0
+    """Minimum allowed speed, m/s: time spent below it counts as waiting (paper leaves it open)."""
+    v_max: float = 30.0
+    """Speed cap, m/s: the lane speed limit; commanded speeds are clipped to [0, v_max]."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        _integer(self, "n_vehicles", 1, 1000)
+        if not 0.0 <= self.p_ramp <= 1.0:
+            _fail(self, "p_ramp", self.p_ramp, "must be a probability in [0, 1]")
+        _positive(self, "depart_max", allow_zero=True)
+        _interval(self, "v0_highway")
+        _interval(self, "v0_ramp")
+        for name in ("vehicle_length", "vehicle_width", "highway_length", "lane_width", "ramp_length",
+                     "step_length", "v_desired", "v_max"):
+            _positive(self, name)
+        _positive(self, "v_min", allow_zero=True)
+        _integer(self, "highway_lanes", 1, 8)
+        _integer(self, "window", 0, 1000)
+        _integer(self, "max_steps", 1)
+        if not 0.0 < self.merge_position < self.highway_length:
+            _fail(self, "merge_position", self.merge_position,
+                  f"must lie inside the highway, in (0, {self.highway_length})")
+        if not 0.0 < self.ramp_angle < 90.0:
+            _fail(self, "ramp_angle", self.ramp_angle, "must be in (0, 90) degrees")
+        if not (isinstance(self.accelerations, tuple) and len(self.accelerations) >= 1):
+            _fail(self, "accelerations", self.accelerations, "must be a non-empty tuple of m/s^2")
+        if max(self.v0_highway[1], self.v0_ramp[1], self.v_desired) > self.v_max:
+            _fail(self, "v_max", self.v_max, "must be >= every initial speed and v_desired")
+        if self.ramp_length * math.cos(math.radians(self.ramp_angle)) >= self.merge_position:
+            _fail(self, "ramp_length", self.ramp_length,
+                  "must fit before the merge point (ramp_length * cos(ramp_angle) < merge_position)")
+
+    @property
+    def n_actions(self) -> int:
+        """Size of the discrete action space."""
+        return len(self.accelerations)
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the information state S_i(t): 4 + 8 (w + 1) (84 for w = 9)."""
+        return 4 + 8 * (self.window + 1)
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the mixer's global state: N slots of S_i(t)."""
+        return self.n_vehicles * self.obs_dim
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Table III: the coefficients of the 8 reward terms (all >= 0; the signs are in reward.py)."""
+
+    collision: float = 40.0
+    """c1: penalty per collision."""
+    flow_highway: float = 0.5
+    """c2: weight of the mean highway speed (m/s)."""
+    flow_merging: float = 0.9
+    """c3: weight of the mean merge-road speed (m/s)."""
+    waiting: float = 1.0
+    """c4: penalty per second of vehicle time spent below v_min."""
+    goal: float = 1.0
+    """c5: reward per vehicle reaching the end of the highway."""
+    velocity: float = 3.0
+    """c6: penalty on each agent's relative deviation from v_desired."""
+    efficiency: float = 0.00001
+    """c7: penalty per mg/s of each agent's fuel consumption."""
+    comfort: float = 0.01
+    """c8: penalty per m/s^2 of each agent's |acceleration|."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        for f in dataclasses.fields(self):
+            _positive(self, f.name, allow_zero=True)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the networks (the paper gives none; chosen small so 2 CPU cores can train)."""
+
+    d_model: int = 32
+    """Embedding width of the partial-attention encoders."""
+    n_heads: int = 4
+    """Attention heads per encoder; must divide d_model."""
+    ffn_hidden: int = 64
+    """Hidden width of each encoder's feed-forward block."""
+    q_hidden: int = 64
+    """Hidden width of the utility network that maps S'_i(t) to action values."""
+    mixer_embed: int = 32
+    """Width of the QMIX mixing layer."""
+    hypernet_hidden: int = 64
+    """Hidden width of the mixer's hypernetworks."""
+    feature_scale: tuple[float, float, float, float] = (0.01, 0.1, 0.1, 0.2)
+    """Fixed scale applied to (x [m], y [m], v [m/s], a [m/s^2]) before the networks see them."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        for name in ("d_model", "n_heads", "ffn_hidden", "q_hidden", "mixer_embed", "hypernet_hidden"):
+            _integer(self, name, 1, 4096)
+        if self.d_model % self.n_heads:
+            _fail(self, "n_heads", self.n_heads, f"must divide d_model = {self.d_model}")
+        if len(self.feature_scale) != 4 or min(self.feature_scale) <= 0:
+            _fail(self, "feature_scale", self.feature_scale, "must be 4 positive numbers")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Table I plus the choices the paper leaves open."""
+
+    episodes: int = 1000
+    """Training episodes (paper: 1000)."""
+    batch_size: int = 256
+    """B, transitions per gradient update (paper: 256)."""
+    gamma: float = 0.99
+    """Discount factor (paper: 0.99)."""
+    lr: float = 1e-4
+    """AdamW learning rate (paper: 1e-4)."""
+    weight_decay: float = 0.01
+    """AdamW weight decay (PyTorch default)."""
+    eps_start: float = 1.0
+    """Initial exploration probability (paper: 1.0)."""
+    eps_min: float = 0.05
+    """Floor of the exploration probability (paper: 0.05)."""
+    eps_decay: float = 0.99
+    """Per-episode multiplicative decay of epsilon (paper: 0.99)."""
+    target_update_episodes: int = 4
+    """Copy the online networks into the target networks every this many episodes (paper: 4)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (paper: 1e6)."""
+    update_every: int = 4
+    """Environment steps between gradient updates (paper leaves it open)."""
+    learning_starts: int = 1000
+    """Transitions in the replay before the first update."""
+    double_q: bool = False
+    """Use double-Q targets (online argmax, target evaluation) instead of the paper's max."""
+    grad_clip: float = 10.0
+    """Clip the gradient norm to this value; 0 disables clipping."""
+    checkpoint_every: int = 10
+    """Write a checkpoint every this many episodes (and at the end)."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        for name in ("episodes", "batch_size", "target_update_episodes", "buffer_size", "update_every",
+                     "checkpoint_every"):
+            _integer(self, name, 1)
+        _integer(self, "learning_starts", 0)
+        if not 0.0 <= self.gamma <= 1.0:
+            _fail(self, "gamma", self.gamma, "must be in [0, 1]")
+        _positive(self, "lr")
+        _positive(self, "weight_decay", allow_zero=True)
+        _positive(self, "grad_clip", allow_zero=True)
+        for name in ("eps_start", "eps_min", "eps_decay"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                _fail(self, name, getattr(self, name), "must be in [0, 1]")
+        if self.eps_min > self.eps_start:
+            _fail(self, "eps_min", self.eps_min, f"must be <= eps_start = {self.eps_start}")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named bundle of the four configs."""
+
+    name: str
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Preset":
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        parts: dict[str, Any] = {"name": data.get("name", "custom")}
+        for key, kind in (("scenario", ScenarioConfig), ("reward", RewardWeights), ("model", ModelConfig),
+                          ("train", TrainConfig)):
+            raw = dict(data.get(key, {}))
+            known = {f.name for f in dataclasses.fields(kind)}
+            unknown = sorted(set(raw) - known)
+            if unknown:
+                raise ValueError(f"{kind.__name__}: unknown field(s) {unknown}; allowed: {sorted(known)}")
+            raw = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
+            parts[key] = kind(**raw)
+        return cls(**parts)
+
+
+PRESETS: dict[str, Preset] = {
+    # CI and notebooks: 4 vehicles released in 10 s, 200 steps, a few episodes.
+    "tiny": Preset(
+        name="tiny",
+        scenario=ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=200),
+        model=ModelConfig(d_model=16, n_heads=2, ffn_hidden=32, q_hidden=32, mixer_embed=16, hypernet_hidden=32),
+        train=TrainConfig(episodes=3, batch_size=32, buffer_size=5_000, learning_starts=64, update_every=4,
+                          checkpoint_every=1, lr=5e-4),
+    ),
+    # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s.
+    "small": Preset(
+        name="small",
+        scenario=ScenarioConfig(n_vehicles=8, depart_max=30.0, max_steps=400),
+        train=TrainConfig(episodes=150, batch_size=128, buffer_size=200_000, learning_starts=1_000,
+                          update_every=4, eps_decay=0.97, target_update_episodes=2, lr=5e-4,
+                          checkpoint_every=10),
+    ),
+    # The paper: Tables I-III.
+    "paper": Preset(name="paper"),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name``; an unknown name raises ``ValueError`` listing the known ones."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,234 @@
+"""``MergeEnv``: the paper's highway merge as a native PettingZoo ``ParallelEnv``.
+
+Agents are the N vehicles of an episode (``possible_agents``); ``agents`` holds those in the network
+now: a vehicle appears at its departure and leaves on arrival (``terminated``), and a collision ends the
+episode for everyone (``terminated``). After ``max_steps`` steps all remaining agents are ``truncated``.
+While no vehicle is in the network (before the first departure, or between arrivals and the next
+departure) the env advances the simulation by itself, so ``agents`` is empty only once the episode ends.
+
+Each agent's action is an index into ``ScenarioConfig.accelerations`` (``Discrete(9)``), applied exactly
+for one step (clipped only so the speed stays in ``[0, v_max]``). An agent missing from the actions dict
+keeps its speed (0 m/s^2). Each agent receives the team reward r(t); ``infos[agent]`` holds its
+``front`` and ``opposite`` vehicles (agent names or None), its ``slot`` and the reward ``terms``.
+
+For learning code: :meth:`state` is the mixer's global state, :attr:`obs_array` the ``(N, obs_dim)``
+information states and :attr:`alive` the ``(N,)`` mask of slots in the network.
+
+``controller="idm"`` runs the IDM baseline: the simulator drives every vehicle, actions must be empty,
+and every quantity (reward terms, metrics) is measured exactly as for a learned policy.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from pamerge.config import BACKENDS, RewardWeights, ScenarioConfig
+from pamerge.metrics import EpisodeMetrics
+from pamerge.observation import NONE, KinematicHistory, information_states, neighbours
+from pamerge.reward import TERMS, reward_terms, total_reward
+from pamerge.scenario import VehicleSpec, agent_name, sample_vehicles
+from pamerge.sim import Simulator, Snapshot
+
+__all__ = ["MergeEnv", "CONTROLLERS"]
+
+CONTROLLERS = ("rl", "idm")
+
+
+def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, connection: str = "libsumo") -> Simulator:
+    """The simulator for ``backend`` (``"sumo"`` or ``"highway"``); the one place a name becomes a class."""
+    if backend == "sumo":
+        from pamerge.sumo import SumoSimulator
+
+        return SumoSimulator(cfg, connection=connection, gui=gui)
+    if backend == "highway":
+        if gui:
+            raise ValueError("gui=True is only available with backend='sumo' (sumo-gui)")
+        from pamerge.highway import HighwaySimulator
+
+        return HighwaySimulator(cfg)
+    raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
+
+
+class MergeEnv(ParallelEnv):
+    """The multi-agent highway merge (see the module docstring)."""
+
+    metadata = {"name": "pamerge_merge_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario: ScenarioConfig | None = None, reward: RewardWeights | None = None,
+                 backend: str = "sumo", *, controller: str = "rl", gui: bool = False,
+                 connection: str = "libsumo", seed: int = 0) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller = {controller!r} is invalid: choose one of {list(CONTROLLERS)}")
+        self.scenario = scenario or ScenarioConfig()
+        self.weights = reward or RewardWeights()
+        self.backend, self.controller = backend, controller
+        self.render_mode = None
+        cfg = self.scenario
+        self.possible_agents = [agent_name(i) for i in range(cfg.n_vehicles)]
+        self._slot = {a: i for i, a in enumerate(self.possible_agents)}
+        self._obs_space = spaces.Box(-np.inf, np.inf, shape=(cfg.obs_dim,), dtype=np.float32)
+        self._act_space = spaces.Discrete(cfg.n_actions)
+        self._acc = np.asarray(cfg.accelerations, dtype=float)
+        self._keep_speed = int(np.argmin(np.abs(self._acc)))
+        self.sim = make_simulator(cfg, backend, gui=gui, connection=connection)
+        self._seeds = np.random.default_rng(seed)
+        self.history = KinematicHistory(cfg.n_vehicles, cfg.window)
+        self.agents: list[str] = []
+        self.vehicles: list[VehicleSpec] = []
+        self.episode_seed: int | None = None
+        self.t = 0
+        self.snapshot = Snapshot.empty(cfg.n_vehicles)
+        self.alive = np.zeros(cfg.n_vehicles, dtype=bool)
+        self.obs_array = np.zeros((cfg.n_vehicles, cfg.obs_dim), dtype=np.float32)
+        self.front = np.full(cfg.n_vehicles, NONE)
+        self.opposite = np.full(cfg.n_vehicles, NONE)
+        self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
+        self._finished = np.zeros(cfg.n_vehicles, dtype=bool)
+        self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
+
+    # -- spaces ------------------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Box:
+        """``Box((4 + 8(w+1),))`` float32: the information state S_i(t)."""
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Discrete:
+        """``Discrete(len(accelerations))``: index into ``ScenarioConfig.accelerations``."""
+        return self._act_space
+
+    # -- episode -----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode; ``seed`` fixes the vehicles (numpy) and SUMO's ``--seed``."""
+        if seed is None:
+            seed = int(self._seeds.integers(0, 2**31 - 1))
+        elif not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**31:
+            raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
+        self.episode_seed = int(seed)
+        cfg = self.scenario
+        self.vehicles = sample_vehicles(cfg, np.random.default_rng(self.episode_seed))
+        self.snapshot = self.sim.start(self.vehicles, self.episode_seed, controlled=self.controller == "rl")
+        self.history.reset()
+        self.t = 0
+        self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
+        self.alive[:] = False
+        self._finished[:] = False
+        self.agents = []
+        self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
+        self._advance_while_empty({})
+        self._observe()
+        self.agents = self._alive_names()
+        return self._obs_dict(self.agents), self._info_dict(self.agents, self._zero_terms())
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """Apply one action per agent for one step; see the module docstring for the rules."""
+        if self.episode_seed is None:
+            raise RuntimeError("call reset() before step()")
+        accel = self._accelerations(actions)
+        before = list(self.agents)
+        terms = self._advance(accel)
+        done_episode = terms["__collision"] > 0 or self.t >= self.scenario.max_steps
+        if not done_episode:
+            terms = self._advance_while_empty(terms)
+            done_episode = self.t >= self.scenario.max_steps
+        collided = terms.pop("__collision") > 0
+        self._observe()
+        keys = before + [a for a in self._alive_names() if a not in before]
+        r = total_reward(terms)
+        snap = self.snapshot
+        terminated = {a: bool(collided or snap.arrived[self._slot[a]]) for a in keys}
+        truncated = {a: bool(self.t >= self.scenario.max_steps and not terminated[a]) for a in keys}
+        if collided or done_episode:
+            self.agents = []
+        else:
+            self.agents = [a for a in keys if not (terminated[a] or truncated[a])]
+        for a in keys:
+            if terminated[a] or truncated[a]:
+                self._finished[self._slot[a]] = True
+        return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, terms))
+
+    def state(self) -> np.ndarray:
+        """The mixer's global state: all N slots' information states, concatenated (zeros when absent)."""
+        return self.obs_array.reshape(-1).copy()
+
+    def close(self) -> None:
+        """Stop the simulator."""
+        self.sim.close()
+
+    def episode_metrics(self) -> dict[str, float]:
+        """The running episode's metrics (see :class:`pamerge.metrics.EpisodeMetrics`)."""
+        return self.metrics.as_dict()
+
+    # -- internals ---------------------------------------------------------------------------------
+    def _accelerations(self, actions: dict[str, Any]) -> dict[int, float]:
+        if self.controller == "idm":
+            if actions:
+                raise ValueError("controller='idm' drives every vehicle itself: pass an empty actions dict")
+            return {}
+        n = self.scenario.n_actions
+        for agent, act in actions.items():
+            if agent not in self._slot:
+                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+            if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
+                if not (isinstance(act, np.ndarray) and act.shape == () and 0 <= int(act) < n):
+                    raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
+        dt, v_max, v = self.scenario.step_length, self.scenario.v_max, self.snapshot.v
+        out = {}
+        for agent in self.agents:
+            i = self._slot[agent]
+            a = self._acc[int(actions.get(agent, self._keep_speed))]
+            out[i] = float(np.clip(a, -v[i] / dt, (v_max - v[i]) / dt))  # speed stays in [0, v_max]
+        return out
+
+    def _advance(self, accel: dict[int, float]) -> dict[str, float]:
+        snap = self.sim.step(accel)
+        self.snapshot = snap
+        self.history.push(snap)
+        self.t += 1
+        driven = np.ones(self.scenario.n_vehicles, dtype=bool)  # every vehicle is an agent (or IDM-driven)
+        terms = reward_terms(snap, driven, self.scenario, self.weights)
+        self.metrics.add(snap, terms, total_reward(terms))
+        terms["__collision"] = snap.n_collisions
+        self.alive = snap.present & ~self._finished
+        self._seen |= snap.present | snap.arrived
+        return terms
+
+    def _advance_while_empty(self, terms: dict[str, float]) -> dict[str, float]:
+        """Step with no actions while nobody is in the network but vehicles are still to come."""
+        while not self.alive.any() and not self._seen.all() and self.t < self.scenario.max_steps:
+            more = self._advance({})
+            for k, val in more.items():
+                terms[k] = terms.get(k, 0.0) + val
+            if more["__collision"] > 0:
+                break
+        return terms
+
+    def _alive_names(self) -> list[str]:
+        return [self.possible_agents[i] for i in np.flatnonzero(self.alive)]
+
+    def _observe(self) -> None:
+        self.front, self.opposite = neighbours(self.snapshot, self.scenario.merge_position)
+        self.obs_array = information_states(self.snapshot, self.history, self.front, self.opposite)
+
+    def _obs_dict(self, keys: list[str]) -> dict[str, np.ndarray]:
+        return {a: self.obs_array[self._slot[a]].copy() for a in keys}
+
+    def _zero_terms(self) -> dict[str, float]:
+        return dict.fromkeys(TERMS, 0.0)
+
+    def _info_dict(self, keys: list[str], terms: dict[str, float]) -> dict[str, dict]:
+        name = self.possible_agents
+        out = {}
+        for a in keys:
+            i = self._slot[a]
+            f, o = int(self.front[i]), int(self.opposite[i])
+            out[a] = {"slot": i, "front": name[f] if f != NONE else None,
+                      "opposite": name[o] if o != NONE else None, "terms": dict(terms)}
+        return out

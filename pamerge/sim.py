@@ -1,0 +1,105 @@
+"""The boundary between the Dec-POMDP and a traffic simulator.
+
+``MergeEnv`` talks to a simulator only through :class:`Simulator`; ``pamerge.sumo`` (SUMO through
+libsumo or TraCI) and ``pamerge.highway`` (highway-env) implement it. Every step the simulator returns
+a :class:`Snapshot`: fixed-size arrays over the N vehicle slots, so the observation and reward code is
+simulator-independent and vectorised.
+
+Path coordinate ``s``: every vehicle's position along its own path, in metres, in one frame shared by
+all routes. On the highway ``s`` equals x. On the merge road ``s = merge_position - d`` where ``d`` is
+the distance still to drive to the merge point, so a ramp vehicle and a lane-0 vehicle with the same
+``s`` are equally far from the merge, and after the merge both continue on lane 0 with ``s = x``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Protocol, Sequence
+
+import numpy as np
+
+from pamerge.config import ScenarioConfig
+from pamerge.scenario import VehicleSpec
+
+__all__ = ["Snapshot", "Simulator", "ROAD_HIGHWAY", "ROAD_RAMP"]
+
+ROAD_HIGHWAY = 0
+"""``Snapshot.road`` value of a vehicle on the highway (before or after the merge point)."""
+ROAD_RAMP = 1
+"""``Snapshot.road`` value of a vehicle still on the merge road (before the merge point)."""
+
+
+@dataclass
+class Snapshot:
+    """The traffic after one simulation step; every array has one entry per slot, shape ``(N,)``.
+
+    Entries of absent vehicles (not yet departed, arrived, or removed) are 0 / False.
+    """
+
+    time: float
+    """Simulation time, s."""
+    present: np.ndarray
+    """bool: the vehicle is in the network now."""
+    x: np.ndarray
+    """Front-bumper x, m."""
+    y: np.ndarray
+    """Front-bumper y, m."""
+    v: np.ndarray
+    """Speed, m/s."""
+    a: np.ndarray
+    """Acceleration over the last step, m/s^2."""
+    s: np.ndarray
+    """Path coordinate, m (see the module docstring)."""
+    road: np.ndarray
+    """int: ``ROAD_RAMP`` while on the merge road, else ``ROAD_HIGHWAY``."""
+    lane: np.ndarray
+    """int: lane index of the stream the vehicle is in (merge-road vehicles count as lane 0)."""
+    angle: np.ndarray
+    """Heading, degrees, counter-clockwise from +x (for drawing)."""
+    fuel: np.ndarray
+    """Fuel consumption, mg/s (SUMO's ``getFuelConsumption``)."""
+    arrived: np.ndarray
+    """bool: the vehicle reached the end of the highway during this step (it is no longer present)."""
+    collided: np.ndarray
+    """bool: the vehicle took part in a collision during this step."""
+    n_collisions: int
+    """Number of collisions (colliding pairs) during this step."""
+
+    @classmethod
+    def empty(cls, n: int, time: float = 0.0) -> "Snapshot":
+        """A snapshot with no vehicle present."""
+        z = np.zeros(n)
+        zi = np.zeros(n, dtype=np.int64)
+        zb = np.zeros(n, dtype=bool)
+        return cls(time, zb.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), zi.copy(), zi.copy(),
+                   z.copy(), z.copy(), zb.copy(), zb.copy(), 0)
+
+
+class Simulator(Protocol):
+    """What ``MergeEnv`` needs from a traffic simulator.
+
+    Lifecycle: ``start`` once per episode, then ``step`` repeatedly, then ``close``. ``start`` on a
+    running simulator restarts it. Vehicles enter at their ``VehicleSpec.depart`` time.
+    """
+
+    cfg: ScenarioConfig
+
+    def start(self, vehicles: Sequence[VehicleSpec], seed: int, controlled: bool) -> Snapshot:
+        """Load the scenario at t = 0. ``controlled=False`` lets the simulator's IDM drive everyone."""
+        ...
+
+    def step(self, accelerations: Mapping[int, float]) -> Snapshot:
+        """Advance one ``cfg.step_length``; vehicle ``slot`` follows ``accelerations[slot]`` m/s^2 exactly.
+
+        The caller keeps speeds in ``[0, v_max]``. Vehicles not in the mapping are driven by the
+        simulator (IDM); with ``controlled=False`` the mapping must be empty.
+        """
+        ...
+
+    def lane_shapes(self) -> dict[str, np.ndarray]:
+        """Centre lines of all lanes, ``{lane_id: (P, 2) array of x, y}`` (for drawing and recording)."""
+        ...
+
+    def close(self) -> None:
+        """Stop the simulator and free it; safe to call twice."""
+        ...
