@@ -1,0 +1,115 @@
+"""The QMIX utility network of one agent: partial attention over its two neighbours' histories.
+
+Input: the information state ``S_i(t)`` (paper, eq. ``agent_state``) of length ``4 + 8 (w + 1)``,
+laid out as ``[own (x, y, v, a)] + vec(F) + vec(O)``, each ``vec`` row-major over a
+``(w + 1) x 4`` history with the oldest row first and the newest last.
+
+Output: one value per action, ``Q_i(o_i, .)``.
+
+Axis vocabulary: ``B`` batch, ``N`` agents (any leading axes are allowed and kept), ``T = w + 1``
+time steps, ``F = 4`` features, ``H`` heads, ``D`` model width, ``A`` actions.
+
+Deliberate addition to the paper: every 4-feature group ``(x, y, v, a)`` is first multiplied by the
+fixed buffer ``ModelConfig.feature_scale`` (default ``(0.01, 0.1, 0.1, 0.2)``). Raw ``x`` runs over
+0..400 m while ``a`` is a few m/s^2; the per-row LayerNorm of the histories would otherwise be
+dominated by ``x``, and the agent's own state (which the paper feeds to the Q-head unnormalised)
+would reach the MLP at a scale of hundreds.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from pamerge.config import ModelConfig
+from pamerge.nn.attention import N_FEATURES, PartialAttentionEncoder
+
+__all__ = ["obs_dim_for", "split_information_state", "AgentQNetwork"]
+
+
+def obs_dim_for(window: int) -> int:
+    """Length of ``S_i(t)`` for window ``w``: ``4 + 8 (w + 1)``."""
+    return N_FEATURES + 2 * N_FEATURES * (window + 1)
+
+
+def split_information_state(obs: Tensor, window: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Split ``S_i(t)`` ``(..., 4 + 8 (w + 1))`` into ``(own (..., 4), F (..., T, 4), O (..., T, 4))``."""
+    t = window + 1
+    if obs.shape[-1] != obs_dim_for(window):
+        raise ValueError(f"obs has last axis {obs.shape[-1]}; window {window} needs {obs_dim_for(window)}")
+    rows = obs.unflatten(-1, (1 + 2 * t, N_FEATURES))  # (..., 1 + 2T, F)
+    return rows[..., 0, :], rows[..., 1:1 + t, :], rows[..., 1 + t:, :]
+
+
+class AgentQNetwork(nn.Module):
+    """PA-QMIX utility network (or its VQMIX ablation with ``attention=False``).
+
+    ``S_i -> scale -> (own, F, O)``; ``E'_F = enc_F(F)``, ``E'_O = enc_O(O)`` (separate weights);
+    ``S'_i = [own, E'_F, E'_O]`` of length ``4 + 2 D``; ``Q_i = MLP(S'_i)`` with one hidden ReLU layer
+    of ``model.q_hidden`` units. Weights are shared across agents: any leading axes pass through.
+
+    After each forward call, :attr:`last_attention` holds the (detached) attention weights of that
+    call, for recordings and teaching.
+
+    Args:
+        model: sizes (``d_model``, ``n_heads``, ``ffn_hidden``, ``q_hidden``, ``feature_scale``).
+        window: ``w``.
+        n_actions: ``A`` (paper: 9).
+        attention: False builds VQMIX (no attention parameters).
+    """
+
+    def __init__(self, model: ModelConfig, window: int, n_actions: int = 9, attention: bool = True) -> None:
+        super().__init__()
+        if n_actions < 1:
+            raise ValueError(f"n_actions = {n_actions} is invalid: must be >= 1")
+        self.window = window
+        self.n_actions = n_actions
+        self.obs_dim = obs_dim_for(window)
+        self.embed_dim = N_FEATURES + 2 * model.d_model
+        self.feature_scale: Tensor
+        self.register_buffer("feature_scale", torch.tensor(model.feature_scale, dtype=torch.float32))  # (F,)
+
+        def encoder() -> PartialAttentionEncoder:
+            return PartialAttentionEncoder(window, model.d_model, model.n_heads, model.ffn_hidden, attention)
+
+        self.front = encoder()  # E'_F: the front vehicle's history
+        self.opposite = encoder()  # E'_O: the opposite vehicle's history, separate weights
+        self.q_head = nn.Sequential(nn.Linear(self.embed_dim, model.q_hidden), nn.ReLU(),
+                                    nn.Linear(model.q_hidden, n_actions))
+        self._last_attention: dict[str, Tensor] | None = None
+
+    @property
+    def attention(self) -> bool:
+        """Whether the encoders use multi-head attention (False for VQMIX)."""
+        return self.front.attention
+
+    @property
+    def last_attention(self) -> dict[str, Tensor] | None:
+        """``{"front": (..., H, T, T), "opposite": (..., H, T, T)}`` of the last call; None for VQMIX
+        or before the first call."""
+        return self._last_attention
+
+    def scale(self, obs: Tensor) -> Tensor:
+        """Multiply every ``(x, y, v, a)`` group of ``obs`` ``(..., obs_dim)`` by ``feature_scale``."""
+        rows = obs.unflatten(-1, (-1, N_FEATURES))  # (..., 1 + 2T, F)
+        return (rows * self.feature_scale).flatten(-2)  # (..., obs_dim)
+
+    def embed(self, obs: Tensor) -> Tensor:
+        """``S'_i = [own, E'_F, E'_O]``: ``(..., obs_dim) -> (..., 4 + 2 D)``. Updates :attr:`last_attention`."""
+        lead = obs.shape[:-1]
+        own, front, opposite = split_information_state(self.scale(obs), self.window)  # (..., F), 2x (..., T, F)
+        t = self.window + 1
+        e_f, a_f = self.front(front.reshape(-1, t, N_FEATURES))  # (B', D), (B', H, T, T) | None
+        e_o, a_o = self.opposite(opposite.reshape(-1, t, N_FEATURES))  # (B', D), (B', H, T, T) | None
+        if a_f is None or a_o is None:
+            self._last_attention = None
+        else:
+            self._last_attention = {"front": a_f.detach().reshape(*lead, *a_f.shape[1:]),
+                                    "opposite": a_o.detach().reshape(*lead, *a_o.shape[1:])}
+        e_f = e_f.reshape(*lead, -1)  # (..., D)
+        e_o = e_o.reshape(*lead, -1)  # (..., D)
+        return torch.cat([own, e_f, e_o], dim=-1)  # (..., 4 + 2D)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """Action values ``(..., obs_dim) -> (..., n_actions)``, e.g. ``(B, N, 84) -> (B, N, 9)``."""
+        return self.q_head(self.embed(obs))

@@ -1,0 +1,208 @@
+"""Multi-head attention written out, and the partial-attention encoder of one vehicle history.
+
+Axis vocabulary of the shape comments: ``B`` batch (any leading axes flattened into one), ``T`` time
+steps of the window (``w + 1``), ``F`` kinematic features (4: x, y, v, a), ``H`` heads, ``D`` model
+width (``d_model``), ``d`` width of one head (``D / H``).
+
+Paper, section "Attention Neural Networks": for head ``j``
+
+    Q_j = S W_Q^j,  K_j = S W_K^j,  V_j = S W_V^j,
+    A_j = softmax(Q_j K_j^T / sqrt(d_j)),  Z_j = A_j V_j,
+    Z = [Z_1 ... Z_H] W_O.
+
+Section "Partial Attention" (eqs. 22-31): ``LN`` over the 4 features of every row, a linear
+embedding ``4 -> D``, ``MHA``, a fixed temporal weighting ``E = Z^T alpha`` with
+``alpha = softmax(linspace(0.5, 1, w + 1))``, then ``E' = LN(E + FFN(E))``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "softmax_last",
+    "scaled_dot_product_attention",
+    "temporal_weights",
+    "MultiHeadAttention",
+    "PartialAttentionEncoder",
+]
+
+#: Kinematic features per time step: (x, y, v, a).
+N_FEATURES = 4
+
+
+def softmax_last(x: Tensor) -> Tensor:
+    """Numerically stable softmax over the last axis, written out.
+
+    Same values as ``torch.softmax(x, -1)``; on CPU it is several times faster for the short rows
+    used here (T = 10), where torch's kernel vectorises poorly.
+    """
+    e = (x - x.amax(dim=-1, keepdim=True)).exp()
+    return e / e.sum(dim=-1, keepdim=True)
+
+
+def scaled_dot_product_attention(q: Tensor, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """``softmax(q k^T / sqrt(d)) v`` and the attention weights.
+
+    Args:
+        q, k, v: ``(..., T, d)`` queries, keys and values (any leading axes, e.g. ``(B, H)``).
+
+    Returns:
+        ``(z, a)``: ``z`` is ``(..., T, d)``; ``a`` is ``(..., T, T)``, each row a distribution over
+        the keys (rows sum to 1).
+    """
+    d = q.shape[-1]
+    scores = q @ k.transpose(-2, -1) / math.sqrt(d)  # (..., T, T)
+    a = softmax_last(scores)  # (..., T, T)
+    return a @ v, a  # (..., T, d), (..., T, T)
+
+
+def temporal_weights(n_steps: int, low: float = 0.5, high: float = 1.0) -> Tensor:
+    """The paper's fixed temporal weights ``alpha = softmax(linspace(low, high, n_steps))``.
+
+    Increasing in time, so the newest row (last) weighs most; sums to 1. Shape ``(T,)``.
+    """
+    if n_steps < 1:
+        raise ValueError(f"n_steps = {n_steps} is invalid: must be >= 1")
+    return torch.softmax(torch.linspace(low, high, n_steps), dim=0)
+
+
+class MultiHeadAttention(nn.Module):
+    """Self-attention with ``n_heads`` heads, as in the paper (and ``torch.nn.MultiheadAttention``).
+
+    The per-head projections ``W_Q^j, W_K^j, W_V^j in R^{D x d}`` are held side by side as one
+    ``D x D`` linear map each (head ``j`` owns output columns ``j d .. (j+1) d``); ``W_O`` is
+    ``out_proj``. Biases are included so the module matches ``torch.nn.MultiheadAttention`` exactly
+    (copy its weights with :meth:`load_from_torch`).
+
+    Args:
+        d_model: ``D``, width of the input and output tokens.
+        n_heads: ``H``; must divide ``d_model``.
+    """
+
+    def __init__(self, d_model: int, n_heads: int) -> None:
+        super().__init__()
+        if d_model < 1 or n_heads < 1 or d_model % n_heads:
+            raise ValueError(f"n_heads = {n_heads} must divide d_model = {d_model} (both >= 1)")
+        self.d_model = d_model
+        self.n_heads = n_heads
+        self.head_dim = d_model // n_heads
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.k_proj = nn.Linear(d_model, d_model)
+        self.v_proj = nn.Linear(d_model, d_model)
+        self.out_proj = nn.Linear(d_model, d_model)
+
+    def _split_heads(self, x: Tensor) -> Tensor:
+        b, t, _ = x.shape
+        return x.view(b, t, self.n_heads, self.head_dim).transpose(1, 2)  # (B, H, T, d)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Attend over the time axis.
+
+        Args:
+            x: ``(B, T, D)`` input tokens.
+
+        Returns:
+            ``(z, attn)``: ``z`` is ``(B, T, D)``; ``attn`` is ``(B, H, T, T)``, the per-head weights
+            ``A_j`` (row = query step, column = key step).
+        """
+        b, t, _ = x.shape
+        q = self._split_heads(self.q_proj(x))  # (B, H, T, d)
+        k = self._split_heads(self.k_proj(x))  # (B, H, T, d)
+        v = self._split_heads(self.v_proj(x))  # (B, H, T, d)
+        z, attn = scaled_dot_product_attention(q, k, v)  # (B, H, T, d), (B, H, T, T)
+        z = z.transpose(1, 2).reshape(b, t, self.d_model)  # concat heads: (B, T, D)
+        return self.out_proj(z), attn  # (B, T, D), (B, H, T, T)
+
+    @torch.no_grad()
+    def load_from_torch(self, mha: nn.MultiheadAttention) -> "MultiHeadAttention":
+        """Copy the weights of a ``torch.nn.MultiheadAttention`` (same ``D``, ``H``, with biases).
+
+        Afterwards ``self(x)`` equals ``mha(x, x, x, average_attn_weights=False)`` (for
+        ``batch_first=True``; transpose the input otherwise). Returns ``self``.
+        """
+        if mha.embed_dim != self.d_model or mha.num_heads != self.n_heads:
+            raise ValueError(f"shape mismatch: torch MHA has D={mha.embed_dim}, H={mha.num_heads}; "
+                             f"this one has D={self.d_model}, H={self.n_heads}")
+        if mha.in_proj_weight is None or mha.in_proj_bias is None or mha.out_proj.bias is None:
+            raise ValueError("the torch MHA must use a packed in_proj with biases (kdim = vdim = D, bias=True)")
+        w_q, w_k, w_v = mha.in_proj_weight.chunk(3, dim=0)  # 3 x (D, D)
+        b_q, b_k, b_v = mha.in_proj_bias.chunk(3, dim=0)  # 3 x (D,)
+        for lin, w, bias in ((self.q_proj, w_q, b_q), (self.k_proj, w_k, b_k), (self.v_proj, w_v, b_v),
+                             (self.out_proj, mha.out_proj.weight, mha.out_proj.bias)):
+            lin.weight.copy_(w)
+            lin.bias.copy_(bias)
+        return self
+
+    def to_torch(self, batch_first: bool = True) -> nn.MultiheadAttention:
+        """A ``torch.nn.MultiheadAttention`` holding a copy of these weights."""
+        mha = nn.MultiheadAttention(self.d_model, self.n_heads, batch_first=batch_first)
+        with torch.no_grad():
+            mha.in_proj_weight.copy_(torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight]))
+            mha.in_proj_bias.copy_(torch.cat([self.q_proj.bias, self.k_proj.bias, self.v_proj.bias]))
+            mha.out_proj.weight.copy_(self.out_proj.weight)
+            mha.out_proj.bias.copy_(self.out_proj.bias)
+        return mha
+
+
+class PartialAttentionEncoder(nn.Module):
+    """Encode one neighbour's history ``(w + 1) x 4`` into one embedding ``E'`` of width ``D``.
+
+    ``LN`` (eps 1e-5) over the 4 features of each row -> linear ``4 -> D`` -> ``MHA`` -> fixed
+    temporal weights ``E = Z^T alpha`` -> ``E' = LN(E + FFN(E))`` with ``FFN = Linear-ReLU-Linear``.
+
+    With ``attention=False`` (the VQMIX ablation: the paper's eqs. 26 and 27 omitted) the ``MHA``
+    step is skipped (``Z = X``) and the module holds no attention parameters.
+
+    The multi-head attention has no positional encoding, so it is permutation-equivariant in time;
+    the order of the rows enters only through ``alpha`` (newest weighs most).
+
+    Args:
+        window: ``w``; histories have ``T = w + 1`` rows, oldest first.
+        d_model: ``D``.
+        n_heads: ``H`` (unused when ``attention=False``).
+        ffn_hidden: hidden width of the FFN.
+        attention: build and use the ``MHA`` step.
+    """
+
+    def __init__(self, window: int, d_model: int, n_heads: int, ffn_hidden: int, attention: bool = True) -> None:
+        super().__init__()
+        if window < 0:
+            raise ValueError(f"window = {window} is invalid: must be >= 0")
+        self.window = window
+        self.d_model = d_model
+        self.input_norm = nn.LayerNorm(N_FEATURES, eps=1e-5)
+        self.embed = nn.Linear(N_FEATURES, d_model)
+        self.mha: MultiHeadAttention | None = MultiHeadAttention(d_model, n_heads) if attention else None
+        self.ffn = nn.Sequential(nn.Linear(d_model, ffn_hidden), nn.ReLU(), nn.Linear(ffn_hidden, d_model))
+        self.output_norm = nn.LayerNorm(d_model, eps=1e-5)
+        self.alpha: Tensor
+        self.register_buffer("alpha", temporal_weights(window + 1))  # (T,), fixed, not learned
+
+    @property
+    def attention(self) -> bool:
+        """Whether the ``MHA`` step is used (False for VQMIX)."""
+        return self.mha is not None
+
+    def forward(self, hist: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Encode a batch of histories.
+
+        Args:
+            hist: ``(B, T, 4)`` rows ``(x, y, v, a)``, oldest first; all-zero rows (no vehicle) are fine.
+
+        Returns:
+            ``(e, attn)``: ``e`` is ``(B, D)``; ``attn`` is ``(B, H, T, T)``, or None without attention.
+        """
+        t = self.window + 1
+        if hist.ndim != 3 or hist.shape[1:] != (t, N_FEATURES):
+            raise ValueError(f"hist must be (B, {t}, {N_FEATURES}); got {tuple(hist.shape)}")
+        x = self.embed(self.input_norm(hist))  # (B, T, D)
+        attn: Tensor | None = None
+        z = x
+        if self.mha is not None:
+            z, attn = self.mha(x)  # (B, T, D), (B, H, T, T)
+        e = torch.einsum("btd,t->bd", z, self.alpha)  # E = Z^T alpha: (B, D)
+        return self.output_norm(e + self.ffn(e)), attn  # (B, D)
