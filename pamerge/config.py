@@ -260,6 +260,8 @@ class TrainConfig:
     """Clip the gradient norm to this value; 0 disables clipping."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many episodes (and at the end)."""
+    reward_scale: float = 1.0
+    """Multiply rewards by this inside the loss only (the paper's r(t) is ~10-30 per step; 1 = paper)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self)
@@ -272,6 +274,7 @@ class TrainConfig:
         _positive(self, "lr")
         _positive(self, "weight_decay", allow_zero=True)
         _positive(self, "grad_clip", allow_zero=True)
+        _positive(self, "reward_scale")
         for name in ("eps_start", "eps_min", "eps_decay"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _fail(self, name, getattr(self, name), "must be in [0, 1]")

@@ -1,0 +1,152 @@
+"""Held-out evaluation: greedy policies on scenario seeds never used in training, with 95% CIs.
+
+``evaluate(specs, preset, episodes)`` runs every policy on the same seeds ``EVAL_SEED_BASE + k``
+(training draws its scenario seeds below ``EVAL_SEED_BASE``) and returns a JSON-ready dict:
+per-policy episode metrics and a summary (mean and 95% confidence half-width of reward, mean speed,
+fuel, collisions per episode, collision-free share, arrivals, waiting time). Several checkpoints
+with the same algorithm (training seeds) are pooled under one label. libsumo runs one simulation
+per process, so ``workers > 1`` evaluates in subprocesses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from pamerge.checkpoint import atomic_write
+from pamerge.config import Preset
+from pamerge.env import MergeEnv
+from pamerge.policies import Policy, make_policy
+from pamerge.train import TRAIN_SEED_LIMIT
+
+__all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "evaluate", "summarise",
+           "confidence_interval", "eval_seeds", "write_json"]
+
+EVAL_SEED_BASE = TRAIN_SEED_LIMIT
+"""First held-out scenario seed."""
+
+SUMMARY_METRICS = ("reward", "mean_speed", "mean_speed_highway", "mean_speed_ramp", "fuel_g", "collisions",
+                   "collision_free", "arrivals", "waiting_time")
+
+# Two-sided 95% Student-t quantiles for 1..30 degrees of freedom (then the normal 1.96).
+_T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042)
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A picklable description of a policy: ``name`` in POLICY_NAMES, a checkpoint for learned ones."""
+
+    name: str
+    checkpoint: str | None = None
+    label: str | None = None
+
+    @property
+    def key(self) -> str:
+        """The label results are grouped under (default: the name)."""
+        return self.label or self.name
+
+    def build(self, seed: int = 0) -> Policy:
+        """The policy object."""
+        return make_policy(self.name, self.checkpoint, seed)
+
+
+def eval_seeds(episodes: int) -> list[int]:
+    """The held-out scenario seeds of an evaluation of ``episodes`` episodes."""
+    return [EVAL_SEED_BASE + k for k in range(episodes)]
+
+
+def confidence_interval(values: Sequence[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95% t-interval); half-width 0 for fewer than 2 values."""
+    x = np.asarray(values, dtype=float)
+    if x.size < 2:
+        return (float(x.mean()) if x.size else float("nan"), 0.0)
+    t = _T95[x.size - 2] if x.size - 1 <= len(_T95) else 1.96
+    return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def run_episode(env: MergeEnv, policy: Policy, seed: int) -> dict[str, float]:
+    """One episode of ``policy`` on scenario ``seed``; its metrics (plus ``collision_free``)."""
+    env.reset(seed=seed)
+    while env.agents:
+        env.step(policy.act(env))
+    m = env.episode_metrics()
+    m["collision_free"] = float(m["collisions"] == 0)
+    m["seed"] = seed
+    return m
+
+
+def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dict[str, list[dict]]:
+    specs, preset_dict, backend, seeds, progress = args
+    preset = Preset.from_dict(preset_dict)
+    out: dict[str, list[dict]] = {}
+    envs: dict[str, MergeEnv] = {}
+    try:
+        total = len(specs) * len(seeds)
+        with tqdm(total=total, disable=not progress, desc="evaluate") as bar:
+            for spec in specs:
+                policy = spec.build(seed=0)
+                if policy.controller not in envs:
+                    for e in envs.values():
+                        e.close()
+                    envs = {policy.controller: MergeEnv(preset.scenario, preset.reward, backend,
+                                                        controller=policy.controller)}
+                env = envs[policy.controller]
+                for s in seeds:
+                    out.setdefault(spec.key, []).append(run_episode(env, policy, s))
+                    bar.update()
+    finally:
+        for e in envs.values():
+            e.close()
+    return out
+
+
+def summarise(episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, float]]]:
+    """``{label: {metric: {"mean", "ci95", "n"}}}`` over each label's episodes."""
+    summary = {}
+    for key, rows in episodes.items():
+        summary[key] = {}
+        for m in SUMMARY_METRICS:
+            mean, half = confidence_interval([r[m] for r in rows])
+            summary[key][m] = {"mean": mean, "ci95": half, "n": len(rows)}
+    return summary
+
+
+def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, backend: str = "sumo",
+             workers: int = 1, progress: bool = True) -> dict[str, Any]:
+    """Evaluate ``specs`` on ``episodes`` held-out seeds; returns ``{"config", "episodes", "summary"}``."""
+    if episodes < 1:
+        raise ValueError(f"episodes = {episodes} is invalid: must be >= 1")
+    for spec in specs:            # fail early, in this process, on a bad name or checkpoint
+        spec.build()
+    seeds = eval_seeds(episodes)
+    jobs = [(list(specs), preset.to_dict(), backend, seeds[k::workers], progress and k == 0)
+            for k in range(max(1, workers))]
+    jobs = [j for j in jobs if j[3]]
+    if len(jobs) == 1:
+        parts = [_run_specs(jobs[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            parts = pool.map(_run_specs, jobs)
+    merged: dict[str, list[dict]] = {}
+    for part in parts:
+        for key, rows in part.items():
+            merged.setdefault(key, []).extend(rows)
+    for rows in merged.values():
+        rows.sort(key=lambda r: (r["seed"]))
+    return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
+                       "policies": [vars(s) for s in specs]},
+            "episodes": merged, "summary": summarise(merged)}
+
+
+def write_json(result: dict[str, Any], path: Path | str) -> None:
+    """Write an evaluation result atomically."""
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(result, indent=1)))

@@ -1,0 +1,172 @@
+"""Train PA-QMIX or VQMIX on the merge: ``pamerge train --preset small --algo pa-qmix --seed 0 --out runs/x``.
+
+The loop reads top to bottom: set up (or resume), then for each episode act ε-greedily, store the
+transitions, update every ``update_every`` steps, refresh the targets every ``target_update_episodes``
+episodes, log a row of ``metrics.csv`` and checkpoint every ``checkpoint_every`` episodes.
+
+A run folder holds ``config.json`` (the full preset, algorithm, seed, backend), ``metrics.csv`` (one row
+per episode), ``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically) and,
+at the end, ``policy.pt`` (weights only, for evaluation and recording).
+
+Episode scenario seeds are drawn from ``[0, TRAIN_SEED_LIMIT)``; evaluation uses seeds above it, so it
+never sees a training scenario.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from pamerge.checkpoint import ALGOS, CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from pamerge.config import Preset
+from pamerge.env import MergeEnv
+from pamerge.metrics import METRIC_NAMES
+from pamerge.qmix import QMixLearner, epsilon, epsilon_greedy, target_update_due
+from pamerge.replay import ReplayBuffer
+
+__all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
+
+TRAIN_SEED_LIMIT = 1_000_000_000
+"""Training scenarios use seeds below this; held-out evaluation seeds start here."""
+
+CSV_COLUMNS = ("episode", "episode_seed", *METRIC_NAMES, "epsilon", "loss", "updates", "wall_time")
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+def episode_seed(run_seed: int, episode: int) -> int:
+    """The scenario seed of training episode ``episode`` of run ``run_seed`` (in ``[0, TRAIN_SEED_LIMIT)``)."""
+    return int(np.random.SeedSequence([run_seed, episode]).generate_state(1)[0]) % TRAIN_SEED_LIMIT
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+    atomic_write(path, write)
+
+
+def _read_csv(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return [dict(r) for r in csv.DictReader(fh)]
+
+
+def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str = "sumo", resume: bool = False,
+          episodes: int | None = None, progress: bool = True) -> Path:
+    """Train and return the run folder. ``episodes`` overrides ``preset.train.episodes`` (total, not extra).
+
+    ``resume=True`` continues the run in ``out`` from its last checkpoint: the continuation is the one an
+    uninterrupted run would have produced. Raises :class:`TrainingDiverged` on a NaN loss.
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"algo = {algo!r} is invalid: choose one of {list(ALGOS)}")
+    if not isinstance(seed, int) or not 0 <= seed < 2**31:
+        raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
+    out = Path(out)
+    sc, tc = preset.scenario, preset.train
+    total = episodes if episodes is not None else tc.episodes
+    if total < 1:
+        raise ValueError(f"episodes = {total} is invalid: must be >= 1")
+
+    # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)                  # exploration and replay sampling
+    learner = QMixLearner(sc, preset.model, tc, attention=algo == "pa-qmix")
+    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window)
+    start, total_steps, rows = 0, 0, []
+    ckpt_path = out / "checkpoint.pt"
+    config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
+    if resume:
+        ck = load_checkpoint(ckpt_path)
+        if ck.get("config") != config:
+            raise CheckpointError(f"{ckpt_path} was written by a different run configuration; "
+                                  f"resume with the same preset, algo, seed and backend")
+        learner.load_state_dict(ck["learner"])
+        replay = ReplayBuffer.load(out / ck["replay_file"])
+        rng.bit_generator.state = json.loads(ck["numpy_rng"])
+        torch.set_rng_state(ck["torch_rng"])
+        start, total_steps = int(ck["episode"]), int(ck["total_steps"])
+        rows = [r for r in _read_csv(out / "metrics.csv") if int(r["episode"]) < start]
+    else:
+        if ckpt_path.exists():
+            raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose a new --out")
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
+    env = MergeEnv(sc, preset.reward, backend, seed=seed)
+    t_start = time.perf_counter()
+
+    def checkpoint(next_episode: int) -> None:
+        name = f"replay-e{next_episode}.npz"
+        def write_replay(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:
+                replay.save(fh)
+        atomic_write(out / name, write_replay)
+        save_checkpoint(ckpt_path, {
+            "algo": algo, "preset": preset.to_dict(), "config": config, "episode": next_episode,
+            "total_steps": total_steps, "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(),
+            "learner": learner.state_dict(), "replay_file": name,
+            "numpy_rng": json.dumps(rng.bit_generator.state), "torch_rng": torch.get_rng_state()})
+        for old in out.glob("replay-e*.npz"):
+            if old.name != name:
+                old.unlink()
+        _write_csv(out / "metrics.csv", rows)
+
+    bar = tqdm(range(start, total), initial=start, total=total, disable=not progress, desc=f"{algo} seed {seed}")
+    try:
+        for ep in bar:
+            # -- one episode ------------------------------------------------------------------------
+            eps = epsilon(ep, tc)
+            ep_seed = episode_seed(seed, ep)
+            env.reset(seed=ep_seed)
+            j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
+            losses: list[float] = []
+            while env.agents:
+                acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, eps, rng)   # (N,)
+                _, rewards, _, _, _ = env.step({a: int(acts[env._slot[a]]) for a in env.agents})
+                reward = next(iter(rewards.values()))
+                # Terminal (no bootstrap): a collision, or every vehicle gone before the time limit.
+                done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < sc.max_steps)
+                replay.set_outcome(j, np.maximum(acts, 0), reward, done)
+                j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
+                total_steps += 1
+                # -- learn ------------------------------------------------------------------------
+                if total_steps % tc.update_every == 0 and replay.n_transitions >= max(tc.learning_starts, 1):
+                    loss = learner.update(replay.sample(tc.batch_size, rng), tc.reward_scale)
+                    if not np.isfinite(loss):
+                        raise TrainingDiverged(
+                            f"the loss became {loss} at episode {ep}, step {total_steps}; stopped. The last good "
+                            f"checkpoint is kept in {ckpt_path if ckpt_path.exists() else '(none written yet)'}; "
+                            f"try a lower lr or a reward_scale < 1")
+                    losses.append(loss)
+            # -- end of episode: targets, log, checkpoint ---------------------------------------------
+            if target_update_due(ep, tc):
+                learner.update_target()
+            m = env.episode_metrics()
+            rows.append({"episode": ep, "episode_seed": ep_seed, **m, "epsilon": eps,
+                         "loss": float(np.mean(losses)) if losses else float("nan"), "updates": len(losses),
+                         "wall_time": round(time.perf_counter() - t_start, 3)})
+            bar.set_postfix(reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}")
+            if (ep + 1) % tc.checkpoint_every == 0 or ep + 1 == total:
+                checkpoint(ep + 1)
+            else:
+                _write_csv(out / "metrics.csv", rows)
+    finally:
+        env.close()
+        bar.close()
+    save_checkpoint(out / "policy.pt", {"algo": algo, "preset": preset.to_dict(), "seed": seed,
+                                        "episodes": total, "agent": learner.agent.state_dict(),
+                                        "mixer": learner.mixer.state_dict()})
+    return out
