@@ -11,6 +11,12 @@ for one step (clipped only so the speed stays in ``[0, v_max]``). An agent missi
 keeps its speed (0 m/s^2). Each agent receives the team reward r(t); ``infos[agent]`` holds its
 ``front`` and ``opposite`` vehicles (agent names or None), its ``slot`` and the reward ``terms``.
 
+:meth:`episode_metrics` covers the transitions made by :meth:`step` (from the state ``reset`` returns
+on), so its ``reward`` is the return the agents received.
+
+``reset(seed=..., options={"vehicles": [VehicleSpec, ...]})`` replaces the sampled vehicles by
+hand-built ones (tests, lessons); without it the seed's Table II draw is used.
+
 For learning code: :meth:`state` is the mixer's global state, :attr:`obs_array` the ``(N, obs_dim)``
 information states and :attr:`alive` the ``(N,)`` mask of slots in the network.
 
@@ -21,6 +27,7 @@ and every quantity (reward terms, metrics) is measured exactly as for a learned 
 from __future__ import annotations
 
 import functools
+import warnings
 from typing import Any
 
 import numpy as np
@@ -92,6 +99,8 @@ class MergeEnv(ParallelEnv):
         self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
         self._finished = np.zeros(cfg.n_vehicles, dtype=bool)
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
+        self._driven = np.ones(cfg.n_vehicles, dtype=bool)  # every vehicle is an agent (or IDM-driven)
+        self._arrived = np.zeros(cfg.n_vehicles, dtype=bool)  # arrived during the current step() call
 
     # -- spaces ------------------------------------------------------------------------------------
     @functools.lru_cache(maxsize=None)
@@ -106,14 +115,26 @@ class MergeEnv(ParallelEnv):
 
     # -- episode -----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """Start an episode; ``seed`` fixes the vehicles (numpy) and SUMO's ``--seed``."""
+        """Start an episode; ``seed`` fixes the vehicles (numpy) and SUMO's ``--seed``.
+
+        ``options={"vehicles": [VehicleSpec, ...]}`` replaces the sampled vehicles by hand-built ones
+        (one per slot ``0..N-1``), for tests and lessons that need known positions and speeds.
+        """
         if seed is None:
             seed = int(self._seeds.integers(0, 2**31 - 1))
         elif not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**31:
             raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"vehicles"})
+        if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
+            warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
+                          stacklevel=2)
         self.episode_seed = int(seed)
         cfg = self.scenario
-        self.vehicles = sample_vehicles(cfg, np.random.default_rng(self.episode_seed))
+        if options.get("vehicles") is not None:
+            self.vehicles = self._check_vehicles(options["vehicles"])
+        else:
+            self.vehicles = sample_vehicles(cfg, np.random.default_rng(self.episode_seed))
         self.snapshot = self.sim.start(self.vehicles, self.episode_seed, controlled=self.controller == "rl")
         self.history.reset()
         self.t = 0
@@ -123,6 +144,10 @@ class MergeEnv(ParallelEnv):
         self.agents = []
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
         self._advance_while_empty({})
+        # The steps run before the first vehicle appears are part of the initial state, not of any
+        # transition an agent is rewarded for: the episode metrics start from the state returned here,
+        # so metrics["reward"] is the sum of the rewards step() returns.
+        self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
         self._observe()
         self.agents = self._alive_names()
         return self._obs_dict(self.agents), self._info_dict(self.agents, self._zero_terms())
@@ -133,6 +158,7 @@ class MergeEnv(ParallelEnv):
             raise RuntimeError("call reset() before step()")
         accel = self._accelerations(actions)
         before = list(self.agents)
+        self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
         terms = self._advance(accel)
         done_episode = terms["__collision"] > 0 or self.t >= self.scenario.max_steps
         if not done_episode:
@@ -142,8 +168,8 @@ class MergeEnv(ParallelEnv):
         self._observe()
         keys = before + [a for a in self._alive_names() if a not in before]
         r = total_reward(terms)
-        snap = self.snapshot
-        terminated = {a: bool(collided or snap.arrived[self._slot[a]]) for a in keys}
+        # Not snapshot.arrived: a vehicle that arrived before a fast-forward is not in the last snapshot's flags.
+        terminated = {a: bool(collided or self._arrived[self._slot[a]]) for a in keys}
         truncated = {a: bool(self.t >= self.scenario.max_steps and not terminated[a]) for a in keys}
         if collided or done_episode:
             self.agents = []
@@ -167,6 +193,24 @@ class MergeEnv(ParallelEnv):
         return self.metrics.as_dict()
 
     # -- internals ---------------------------------------------------------------------------------
+    def _check_vehicles(self, vehicles: Any) -> list[VehicleSpec]:
+        """Hand-built vehicles for ``reset(options={"vehicles": ...})``: one valid spec per slot."""
+        cfg = self.scenario
+        specs = sorted(vehicles, key=lambda v: getattr(v, "slot", -1))
+        if not all(isinstance(v, VehicleSpec) for v in specs):
+            raise ValueError("options['vehicles'] must be a list of pamerge.scenario.VehicleSpec")
+        if [v.slot for v in specs] != list(range(cfg.n_vehicles)):
+            raise ValueError(f"options['vehicles'] must hold one VehicleSpec per slot 0..{cfg.n_vehicles - 1} "
+                             f"(ScenarioConfig.n_vehicles), got slots {[v.slot for v in specs]}")
+        for v in specs:
+            lanes = cfg.highway_lanes if v.route == "HW" else 1
+            if v.route not in ("HW", "M") or not 0 <= v.lane < lanes:
+                raise ValueError(f"{v}: route must be 'HW' (lane 0..{cfg.highway_lanes - 1}) or 'M' (lane 0)")
+            if not (0.0 <= v.depart and 0.0 <= v.speed <= cfg.v_max and v.length == cfg.vehicle_length):
+                raise ValueError(f"{v}: needs depart >= 0 s, speed in [0, v_max = {cfg.v_max}] m/s and "
+                                 f"length = ScenarioConfig.vehicle_length = {cfg.vehicle_length} m")
+        return specs
+
     def _accelerations(self, actions: dict[str, Any]) -> dict[int, float]:
         if self.controller == "idm":
             if actions:
@@ -176,28 +220,33 @@ class MergeEnv(ParallelEnv):
         for agent, act in actions.items():
             if agent not in self._slot:
                 raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+            if type(act) is int and 0 <= act < n:  # the common case, checked first because it is cheap
+                continue
             if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
                 if not (isinstance(act, np.ndarray) and act.shape == () and 0 <= int(act) < n):
                     raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
-        dt, v_max, v = self.scenario.step_length, self.scenario.v_max, self.snapshot.v
-        out = {}
-        for agent in self.agents:
-            i = self._slot[agent]
-            a = self._acc[int(actions.get(agent, self._keep_speed))]
-            out[i] = float(np.clip(a, -v[i] / dt, (v_max - v[i]) / dt))  # speed stays in [0, v_max]
-        return out
+        agents = self.agents
+        if not agents:
+            return {}
+        dt, v_max = self.scenario.step_length, self.scenario.v_max
+        k = len(agents)
+        slots = np.fromiter((self._slot[a] for a in agents), np.int64, k)                         # (K,)
+        index = np.fromiter((int(actions.get(a, self._keep_speed)) for a in agents), np.int64, k)  # (K,)
+        v = self.snapshot.v[slots]                                                                # (K,) m/s
+        acc = np.clip(self._acc[index], -v / dt, (v_max - v) / dt)  # m/s^2: the speed stays in [0, v_max]
+        return dict(zip(slots.tolist(), acc.tolist()))
 
     def _advance(self, accel: dict[int, float]) -> dict[str, float]:
         snap = self.sim.step(accel)
         self.snapshot = snap
         self.history.push(snap)
         self.t += 1
-        driven = np.ones(self.scenario.n_vehicles, dtype=bool)  # every vehicle is an agent (or IDM-driven)
-        terms = reward_terms(snap, driven, self.scenario, self.weights)
+        terms = reward_terms(snap, self._driven, self.scenario, self.weights)
         self.metrics.add(snap, terms, total_reward(terms))
         terms["__collision"] = snap.n_collisions
         self.alive = snap.present & ~self._finished
         self._seen |= snap.present | snap.arrived
+        self._arrived |= snap.arrived
         return terms
 
     def _advance_while_empty(self, terms: dict[str, float]) -> dict[str, float]:
@@ -218,7 +267,8 @@ class MergeEnv(ParallelEnv):
         self.obs_array = information_states(self.snapshot, self.history, self.front, self.opposite)
 
     def _obs_dict(self, keys: list[str]) -> dict[str, np.ndarray]:
-        return {a: self.obs_array[self._slot[a]].copy() for a in keys}
+        obs = self.obs_array.copy()  # one copy per step; each agent gets a row of it
+        return {a: obs[self._slot[a]] for a in keys}
 
     def _zero_terms(self) -> dict[str, float]:
         return dict.fromkeys(TERMS, 0.0)

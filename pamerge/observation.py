@@ -25,7 +25,7 @@ from pamerge.sim import Snapshot
 __all__ = ["NONE", "KinematicHistory", "neighbours", "information_states"]
 
 NONE = -1
-"""Slot value meaning "no vehicle"."""
+"""Slot value meaning "no vehicle" (-1: :func:`information_states` relies on it indexing a zero row)."""
 
 
 class KinematicHistory:
@@ -43,9 +43,11 @@ class KinematicHistory:
 
     def push(self, snap: Snapshot) -> None:
         """Append the kinematic state of ``snap`` (zeros for absent slots), dropping the oldest row."""
-        self.data[:, :-1] = self.data[:, 1:]
-        newest = np.stack([snap.x, snap.y, snap.v, snap.a], axis=1)  # (N, F)
-        self.data[:, -1] = np.where(snap.present[:, None], newest, 0.0)
+        data = self.data
+        data[:, :-1] = data[:, 1:]          # numpy copies overlapping slices correctly
+        newest = data[:, -1]                # (N, F), a view
+        newest[:, 0], newest[:, 1], newest[:, 2], newest[:, 3] = snap.x, snap.y, snap.v, snap.a
+        newest[~snap.present] = 0.0
 
 
 def neighbours(snap: Snapshot, merge_x: float) -> tuple[np.ndarray, np.ndarray]:
@@ -55,17 +57,19 @@ def neighbours(snap: Snapshot, merge_x: float) -> tuple[np.ndarray, np.ndarray]:
     Entries of absent slots are :data:`NONE`.
     """
     p, s, road, lane = snap.present, snap.s, snap.road, snap.lane
+    n = len(s)
     past = s >= merge_x                                             # (N,) past the merge point
-    pair = p[:, None] & p[None, :] & ~np.eye(len(s), dtype=bool)    # (N, N) i, j both present, i != j
+    pair = p[:, None] & p[None, :]                                  # (N, N) i, j both present
+    pair[np.diag_indices(n)] = False                                # ... and i != j
+    ds = s[None, :] - s[:, None]                                    # (N, N) s_j - s_i, m
     # j is ahead on i's path: same lane stream, further along, and on the same road unless j has merged.
-    ahead = pair & (lane[:, None] == lane[None, :]) & (s[None, :] > s[:, None]) \
-        & (past[None, :] | (road[None, :] == road[:, None]))
-    gap = np.where(ahead, s[None, :] - s[:, None], np.inf)          # (N, N) m
+    ahead = pair & (lane[:, None] == lane[None, :]) & (ds > 0) & (past[None, :] | (road[None, :] == road[:, None]))
+    gap = np.where(ahead, ds, np.inf)                               # (N, N) m
     front = np.where(ahead.any(axis=1), gap.argmin(axis=1), NONE)
     # Opposite: both before the merge point on the two merging streams (lane 0 / merge road), other road.
     merging = p & ~past & (lane == 0)
     opp = merging[:, None] & merging[None, :] & (road[:, None] != road[None, :])
-    diff = np.where(opp, np.abs(s[None, :] - s[:, None]), np.inf)  # |d_j - d_i|, d = distance to merge
+    diff = np.where(opp, np.abs(ds), np.inf)                        # |d_j - d_i|, d = distance to merge
     opposite = np.where(opp.any(axis=1), diff.argmin(axis=1), NONE)  # ties -> lowest slot
     return front.astype(np.int64), opposite.astype(np.int64)
 
@@ -75,10 +79,11 @@ def information_states(snap: Snapshot, history: KinematicHistory, front: np.ndar
     """``(N, 4 + 8(w+1))`` float32 information states; rows of absent slots are all zeros."""
     hist = history.data                                              # (N, T, F)
     n, t, f = hist.shape
-    own = np.stack([snap.x, snap.y, snap.v, snap.a], axis=1)         # (N, F)
-    zeros = np.zeros((t, f))
-    fh = np.where((front >= 0)[:, None, None], hist[np.maximum(front, 0)], zeros)      # (N, T, F)
-    oh = np.where((opposite >= 0)[:, None, None], hist[np.maximum(opposite, 0)], zeros)  # (N, T, F)
-    obs = np.concatenate([own, fh.reshape(n, t * f), oh.reshape(n, t * f)], axis=1)   # (N, 4 + 8T)
+    # One extra all-zero row at index N, which index NONE (= -1) picks: "no vehicle" needs no branch.
+    rows = np.concatenate([hist.reshape(n, t * f), np.zeros((1, t * f))])  # (N + 1, T*F)
+    obs = np.empty((n, 4 + 2 * t * f), dtype=np.float32)                  # (N, 4 + 8T)
+    obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3] = snap.x, snap.y, snap.v, snap.a   # own state S̄_i(t)
+    obs[:, 4:4 + t * f] = rows[front]                                     # vec(F_i(t)), row-major
+    obs[:, 4 + t * f:] = rows[opposite]                                   # vec(O_i(t))
     obs[~snap.present] = 0.0
-    return obs.astype(np.float32)
+    return obs

@@ -106,6 +106,7 @@ class SumoSimulator:
             libsumo.start(cmd)
             _LIBSUMO_OWNER[0] = self
             self._api = libsumo
+            self._tc = libsumo.constants
         else:
             import traci
 
@@ -114,10 +115,15 @@ class SumoSimulator:
                 cmd += ["--start", "true", "--quit-on-end", "true"]
             traci.start(cmd, label=self._label)
             self._api = traci.getConnection(self._label)
+            self._tc = traci.constants  # a TraCI Connection has no ``constants`` attribute, unlike libsumo
         self._taken_over = False
         self.controlled = controlled
         self.specs = list(vehicles)
         self._slot = {v.name: v.slot for v in self.specs}
+        self._names = [v.name for v in self.specs]
+        tc = self._tc
+        self._vars = (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ANGLE, tc.VAR_DISTANCE,
+                      tc.VAR_FUELCONSUMPTION)   # the order _read unpacks them in
         # s = s0 + distance driven: 0 on the highway, the merge point minus the ramp path on route M.
         self._s0 = np.array([0.0 if v.route == "HW" else self.net.merge_x - self.net.ramp_path for v in self.specs])
         self._route_ramp = np.array([v.route == "M" for v in self.specs])
@@ -150,6 +156,7 @@ class SumoSimulator:
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
             self.close()
+            self._tmp.cleanup()  # explicitly, so Python does not warn about an implicit cleanup
         except Exception:  # noqa: BLE001
             pass
 
@@ -161,36 +168,38 @@ class SumoSimulator:
                 raise RuntimeError("this SUMO simulation was closed because another libsumo simulation started "
                                    "in this process (libsumo runs one at a time); call reset() to restart it")
             raise RuntimeError("the simulator is not running: call start() (MergeEnv.reset()) first")
-        api, dt, last = self._api, self.cfg.step_length, self._last
-        for slot, acc in accelerations.items():
-            api.vehicle.setSpeed(self.specs[slot].name, max(0.0, float(last.v[slot]) + float(acc) * dt))
+        api, dt = self._api, self.cfg.step_length
+        if accelerations:
+            v = self._last.v.tolist()            # python floats: same values as float(v[slot]), faster
+            names, set_speed = self._names, api.vehicle.setSpeed
+            for slot, acc in accelerations.items():
+                set_speed(names[slot], max(0.0, v[slot] + float(acc) * dt))
         api.simulationStep()
         return self._read()
 
     def _read(self) -> Snapshot:
-        api = self._api
-        tc = api.constants
-        n = len(self.specs)
-        snap = Snapshot.empty(n, api.simulation.getTime())
+        api, slot_of = self._api, self._slot
+        snap = Snapshot.empty(len(self.specs), api.simulation.getTime())
         for vid in api.simulation.getDepartedIDList():
-            api.vehicle.subscribe(vid, (tc.VAR_POSITION, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_ANGLE,
-                                        tc.VAR_DISTANCE, tc.VAR_FUELCONSUMPTION))
+            api.vehicle.subscribe(vid, self._vars)
         for vid in api.simulation.getArrivedIDList():
-            snap.arrived[self._slot[vid]] = True
+            snap.arrived[slot_of[vid]] = True
         for col in api.simulation.getCollisions():
             snap.n_collisions += 1
             for vid in (col.collider, col.victim):
-                if vid in self._slot:
-                    snap.collided[self._slot[vid]] = True
-        for vid, res in api.vehicle.getAllSubscriptionResults().items():
-            i = self._slot[vid]
-            snap.present[i] = True
-            snap.x[i], snap.y[i] = res[tc.VAR_POSITION]
-            snap.v[i] = res[tc.VAR_SPEED]
-            snap.a[i] = res[tc.VAR_ACCELERATION]
-            snap.angle[i] = 90.0 - res[tc.VAR_ANGLE]          # SUMO: degrees clockwise from north
-            snap.s[i] = self._s0[i] + res[tc.VAR_DISTANCE]
-            snap.fuel[i] = res[tc.VAR_FUELCONSUMPTION]
+                if vid in slot_of:
+                    snap.collided[slot_of[vid]] = True
+        results = api.vehicle.getAllSubscriptionResults()
+        if results:
+            pos, speed, acc, angle, dist, fuel = self._vars
+            idx = np.fromiter((slot_of[vid] for vid in results), np.int64, len(results))   # (K,)
+            rows = np.array([(*r[pos], r[speed], r[acc], r[angle], r[dist], r[fuel])
+                             for r in results.values()], dtype=float)                       # (K, 7)
+            snap.present[idx] = True
+            snap.x[idx], snap.y[idx], snap.v[idx], snap.a[idx] = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
+            snap.angle[idx] = 90.0 - rows[:, 4]                    # SUMO: degrees clockwise from north
+            snap.s[idx] = self._s0[idx] + rows[:, 5]
+            snap.fuel[idx] = rows[:, 6]
         snap.road[:] = np.where(self._route_ramp & (snap.s < self.net.merge_x) & snap.present, ROAD_RAMP, ROAD_HIGHWAY)
         snap.lane[:] = np.where(snap.present, self._lane, 0)
         self._last = snap

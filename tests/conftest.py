@@ -1,0 +1,39 @@
+"""Shared helpers for the tests: hand-made snapshots and hand-built vehicles."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+
+from pamerge.scenario import VehicleSpec
+from pamerge.sim import Snapshot
+
+
+def snapshot(n: int, time: float = 0.0, n_collisions: int = 0, **arrays: Any) -> Snapshot:
+    """A :class:`Snapshot` of ``n`` slots with the given per-slot arrays (others empty).
+
+    ``present`` defaults to all True, so a test only lists the quantities it is about.
+    """
+    snap = Snapshot.empty(n, time)
+    snap.present[:] = True
+    for name, values in arrays.items():
+        target = getattr(snap, name)
+        target[:] = np.asarray(values, dtype=target.dtype)
+    snap.n_collisions = n_collisions
+    return snap
+
+
+@pytest.fixture
+def make_snapshot() -> Callable[..., Snapshot]:
+    """The :func:`snapshot` builder, as a fixture."""
+    return snapshot
+
+
+@pytest.fixture
+def spec() -> Callable[..., VehicleSpec]:
+    """``spec(slot, route, lane, depart, speed)``: a hand-built vehicle of the default length (5 m)."""
+    def make(slot: int, route: str = "HW", lane: int = 0, depart: float = 0.0, speed: float = 10.0) -> VehicleSpec:
+        return VehicleSpec(slot=slot, route=route, lane=lane, depart=depart, speed=speed, length=5.0)  # type: ignore[arg-type]
+    return make
