@@ -1,0 +1,169 @@
+"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
+
+Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
+one function each module offers for it; bad values end with a one-line error, not a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import runpy
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from pamerge.config import BACKENDS, PRESETS, get_preset
+
+__all__ = ["main", "build_parser"]
+
+BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
+              "record": "record_overhead.py"}
+BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (also used for ``--help`` in the README)."""
+    p = argparse.ArgumentParser(prog="pamerge", description="Partial-attention QMIX for safe highway merging.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train PA-QMIX or VQMIX")
+    t.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    t.add_argument("--algo", choices=("pa-qmix", "vqmix"), default="pa-qmix")
+    t.add_argument("--backend", choices=BACKENDS, default="sumo")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", type=Path, required=True, help="run folder")
+    t.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    t.add_argument("--no-progress", action="store_true")
+
+    e = sub.add_parser("evaluate", help="evaluate policies on held-out scenario seeds")
+    e.add_argument("--checkpoint", type=Path, action="append", default=[],
+                   help="a policy.pt/checkpoint.pt (repeat for several; same algorithm -> pooled)")
+    e.add_argument("--policy", nargs="+", default=[], help="baselines to add: idm random")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="scenario to evaluate on (default: the first checkpoint's, else small)")
+    e.add_argument("--backend", choices=BACKENDS, default="sumo")
+    e.add_argument("--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)")
+    e.add_argument("--out", type=Path, required=True, help="JSON file")
+
+    r = sub.add_parser("record", help="record one episode into a rerun .rrd file")
+    r.add_argument("--checkpoint", type=Path, default=None)
+    r.add_argument("--policy", choices=("checkpoint", "idm", "random"), default="checkpoint")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--preset", choices=sorted(PRESETS), default=None)
+    r.add_argument("--backend", choices=BACKENDS, default="sumo")
+    r.add_argument("--out", type=Path, required=True)
+
+    d = sub.add_parser("demo", help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
+    d.add_argument("--out", type=Path, default=Path("runs/demo"))
+    d.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    d.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
+    d.add_argument("--eval-episodes", type=int, default=50)
+    d.add_argument("--seed", type=int, default=0)
+
+    b = sub.add_parser("bench", help="run a benchmark from benchmarks/")
+    b.add_argument("which", choices=sorted(BENCHMARKS), nargs="?", default="env")
+    b.add_argument("args", nargs=argparse.REMAINDER)
+    return p
+
+
+def _train(a: argparse.Namespace) -> None:
+    from pamerge.train import train
+
+    out = train(get_preset(a.preset), a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
+                episodes=a.episodes, progress=not a.no_progress)
+    print(f"run written to {out} (metrics.csv, checkpoint.pt, policy.pt)")
+
+
+def _evaluate(a: argparse.Namespace) -> None:
+    from pamerge.evaluate import PolicySpec, evaluate, write_json
+    from pamerge.checkpoint import load_checkpoint
+    from pamerge.config import Preset
+    from pamerge.plots import summary_table
+
+    specs = []
+    preset = get_preset(a.preset) if a.preset else None
+    for ck in a.checkpoint:
+        data = load_checkpoint(ck)
+        specs.append(PolicySpec(data["algo"], str(ck)))
+        preset = preset or Preset.from_dict(data["preset"])
+    for name in a.policy:
+        if name in ("pa-qmix", "vqmix"):
+            raise ValueError(f"policy {name!r} comes from a checkpoint: pass --checkpoint PATH instead")
+        specs.append(PolicySpec(name))
+    if not specs:
+        raise ValueError("nothing to evaluate: give --checkpoint PATH and/or --policy idm random")
+    result = evaluate(specs, preset or get_preset("small"), a.episodes, backend=a.backend, workers=a.workers)
+    write_json(result, a.out)
+    print(summary_table(result))
+    print(f"written to {a.out}")
+
+
+def _record(a: argparse.Namespace) -> None:
+    from pamerge.record import record_cli
+
+    record_cli(a)
+
+
+def _demo(a: argparse.Namespace) -> None:
+    from pamerge.evaluate import PolicySpec, evaluate, write_json
+    from pamerge.plots import evaluation_comparison, summary_table, training_curves
+    from pamerge.train import train
+
+    preset, out = get_preset(a.preset), a.out
+    t0 = time.perf_counter()
+    runs = {}
+    for algo in ("pa-qmix", "vqmix"):
+        run = out / f"{algo}-seed{a.seed}"
+        resume = (run / "checkpoint.pt").exists()
+        print(f"[demo] training {algo} ({a.preset} preset, seed {a.seed}){' - resuming' if resume else ''}")
+        train(preset, algo, a.seed, run, resume=resume, episodes=a.episodes)
+        runs[algo] = [run]
+    training_curves(runs, out / "training_curves")
+    specs = [PolicySpec("pa-qmix", str(runs["pa-qmix"][0] / "policy.pt")),
+             PolicySpec("vqmix", str(runs["vqmix"][0] / "policy.pt")), PolicySpec("idm"), PolicySpec("random")]
+    print(f"[demo] evaluating on {a.eval_episodes} held-out seeds")
+    result = evaluate(specs, preset, a.eval_episodes, workers=2)
+    write_json(result, out / "evaluation.json")
+    evaluation_comparison(result, out=out / "evaluation")
+    table = summary_table(result)
+    (out / "summary.md").write_text(f"# pamerge demo ({a.preset} preset, training seed {a.seed}, "
+                                    f"{a.eval_episodes} held-out episodes)\n\n{table}\n")
+    print(table)
+    print(f"[demo] done in {time.perf_counter() - t0:.0f} s; figures and summary.md in {out}")
+
+
+def _bench(a: argparse.Namespace) -> None:
+    path = BENCH_DIR / BENCHMARKS[a.which]
+    if not path.exists():
+        raise FileNotFoundError(f"benchmark {path} not found (benchmarks/ ships with the source tree)")
+    sys.argv = [str(path), *a.args]
+    runpy.run_path(str(path), run_name="__main__")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``pamerge`` console script; returns the exit status."""
+    from pamerge.checkpoint import CheckpointError
+    from pamerge.train import TrainingDiverged
+
+    a = build_parser().parse_args(argv)
+    handlers = {"train": _train, "evaluate": _evaluate, "record": _record, "demo": _demo, "bench": _bench}
+    try:
+        handlers[a.command](a)
+    except TrainingDiverged as err:
+        print(f"pamerge: training stopped: {err}", file=sys.stderr)
+        return 1
+    except (ValueError, CheckpointError, FileExistsError, FileNotFoundError, PermissionError, RuntimeError) as err:
+        print(f"pamerge: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pamerge: interrupted; a training run can continue with --resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

@@ -1,0 +1,122 @@
+"""Training end to end on real SUMO: runs, resumes exactly after a kill, refuses bad checkpoints."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from pamerge.checkpoint import CheckpointError, load_checkpoint
+from pamerge.config import PRESETS, Preset, ScenarioConfig
+from pamerge.policies import load_policy
+from pamerge.qmix import QMixLearner
+from pamerge.train import CSV_COLUMNS, TrainingDiverged, train
+
+TINY = PRESETS["tiny"]
+FAST = Preset(name="test", scenario=ScenarioConfig(n_vehicles=3, depart_max=4.0, max_steps=80), model=TINY.model,
+              train=replace(TINY.train, batch_size=16, learning_starts=16, update_every=2))
+
+
+def _rows(run: Path) -> list[dict]:
+    with open(run / "metrics.csv", newline="") as fh:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(fh)]
+
+
+def test_train_tiny_preset_end_to_end(tmp_path):
+    run = train(TINY, "pa-qmix", 0, tmp_path / "run", progress=False)
+    rows = _rows(run)
+    assert len(rows) == TINY.train.episodes
+    assert list(rows[0]) == [c for c in CSV_COLUMNS if c != "wall_time"]
+    assert any(int(r["updates"]) > 0 for r in rows)
+    for name in ("config.json", "checkpoint.pt", "policy.pt"):
+        assert (run / name).exists()
+    ck = torch.load(run / "checkpoint.pt", weights_only=True)   # loads with weights_only
+    assert ck["episode"] == TINY.train.episodes
+    policy = load_policy(run / "policy.pt")
+    assert policy.name == "pa-qmix"
+
+
+def test_same_seed_same_run_and_kill_resume_continues_identically(tmp_path):
+    full = train(FAST, "vqmix", 3, tmp_path / "full", episodes=6, progress=False)
+    # Kill a second run of the same configuration after its third checkpoint, then resume it.
+    code = ("import sys; from dataclasses import replace; from pamerge.config import *; from pamerge.train import train\n"
+            "T = PRESETS['tiny']\n"
+            "P = Preset(name='test', scenario=ScenarioConfig(n_vehicles=3, depart_max=4.0, max_steps=80), model=T.model,"
+            " train=replace(T.train, batch_size=16, learning_starts=16, update_every=2))\n"
+            "train(P, 'vqmix', 3, sys.argv[1], episodes=6, progress=False)\n")
+    part = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(part)])
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if load_checkpoint(part / "checkpoint.pt")["episode"] >= 3:
+                break
+        except CheckpointError:
+            pass
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(part / "checkpoint.pt")["episode"]
+    assert killed_at < 6, "the run finished before it could be killed; make the test run longer"
+    train(FAST, "vqmix", 3, part, episodes=6, resume=True, progress=False)
+    assert _rows(part) == _rows(full)
+    a, b = load_checkpoint(full / "policy.pt"), load_checkpoint(part / "policy.pt")
+    for k in a["agent"]:
+        assert torch.equal(a["agent"][k], b["agent"][k]), k
+
+
+def test_another_seed_gives_another_run(tmp_path):
+    a = train(FAST, "vqmix", 1, tmp_path / "a", episodes=2, progress=False)
+    b = train(FAST, "vqmix", 2, tmp_path / "b", episodes=2, progress=False)
+    assert _rows(a) != _rows(b)
+
+
+def test_truncated_and_tampered_checkpoints_are_refused(tmp_path):
+    run = train(FAST, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupted"):
+        load_checkpoint(run / "checkpoint.pt")
+    with pytest.raises(CheckpointError):
+        train(FAST, "pa-qmix", 0, run, episodes=2, resume=True, progress=False)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "pamerge-qmix", "payload": subprocess.Popen}, evil)   # not loadable weights-only
+    with pytest.raises(CheckpointError, match="refusing|corrupted"):
+        load_checkpoint(evil)
+    torch.save({"something": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a pamerge checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_resume_refuses_another_configuration(tmp_path):
+    run = train(FAST, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
+    with pytest.raises(CheckpointError, match="different run configuration"):
+        train(FAST, "pa-qmix", 1, run, episodes=2, resume=True, progress=False)
+    with pytest.raises(FileExistsError):
+        train(FAST, "pa-qmix", 0, run, episodes=2, progress=False)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    train(FAST, "pa-qmix", 0, run, episodes=2, progress=False)
+    good = load_checkpoint(run / "checkpoint.pt")
+    monkeypatch.setattr(QMixLearner, "update", lambda self, batch, scale=1.0: float("nan"))
+    with pytest.raises(TrainingDiverged, match="NaN|nan") as err:
+        train(FAST, "pa-qmix", 0, run, episodes=4, resume=True, progress=False)
+    assert "checkpoint" in str(err.value)
+    kept = load_checkpoint(run / "checkpoint.pt")
+    assert kept["episode"] == good["episode"] == 2
+
+
+def test_bad_arguments_are_clear(tmp_path):
+    with pytest.raises(ValueError, match="algo"):
+        train(FAST, "dqn", 0, tmp_path / "x")
+    with pytest.raises(ValueError, match="seed"):
+        train(FAST, "pa-qmix", -1, tmp_path / "x")
