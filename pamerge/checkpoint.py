@@ -70,9 +70,12 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     except (zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError, KeyError, AttributeError) as err:
         raise CheckpointError(f"checkpoint {path} is truncated or corrupted and cannot be read "
                               f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
-    except Exception as err:  # the weights-only unpickler refuses foreign objects with its own errors
-        raise CheckpointError(f"checkpoint {path} holds data a pamerge checkpoint never contains "
-                              f"({type(err).__name__}); refusing to load it") from None
+    except Exception as err:  # pickle.UnpicklingError and friends
+        if "unsupported global" in str(err).lower():  # the weights-only unpickler met a foreign object
+            raise CheckpointError(f"checkpoint {path} holds data a pamerge checkpoint never contains "
+                                  f"(references to code); refusing to load it") from None
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupted and cannot be read "
+                              f"({type(err).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a pamerge checkpoint (format tag missing)")
     if data.get("version") != VERSION:
