@@ -18,6 +18,7 @@ from pamerge.config import BACKENDS, PRESETS, get_preset
 __all__ = ["main", "build_parser"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
+              "training": "training_throughput.py",
               "record": "record_overhead.py"}
 BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
 

@@ -321,13 +321,16 @@ PRESETS: dict[str, Preset] = {
         train=TrainConfig(episodes=3, batch_size=32, buffer_size=5_000, learning_starts=64, update_every=4,
                           checkpoint_every=1, lr=5e-4),
     ),
-    # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s.
+    # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s. Learning choices (measured on
+    # this preset): one update per 4 env steps; rewards x0.01 in the loss and double-Q targets, without
+    # which the Q-values (r ~ +15 per step, so Q ~ 1500) diverged after ~50 episodes; faster ε decay
+    # so that 80 episodes end near ε_min.
     "small": Preset(
         name="small",
         scenario=ScenarioConfig(n_vehicles=8, depart_max=30.0, max_steps=400),
-        train=TrainConfig(episodes=150, batch_size=128, buffer_size=200_000, learning_starts=1_000,
-                          update_every=4, eps_decay=0.97, target_update_episodes=2, lr=5e-4,
-                          checkpoint_every=10),
+        train=TrainConfig(episodes=80, batch_size=128, buffer_size=200_000, learning_starts=1_000,
+                          update_every=4, eps_decay=0.95, target_update_episodes=2, lr=5e-4,
+                          checkpoint_every=10, reward_scale=0.01, double_q=True),
     ),
     # The paper: Tables I-III.
     "paper": Preset(name="paper"),
