@@ -39,8 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true")
 
     e = sub.add_parser("evaluate", help="evaluate policies on held-out scenario seeds")
-    e.add_argument("--checkpoint", type=Path, action="append", default=[],
-                   help="a policy.pt/checkpoint.pt (repeat for several; same algorithm -> pooled)")
+    e.add_argument("--checkpoint", type=Path, action="extend", nargs="+", default=[],
+                   help="policy.pt/checkpoint.pt files (several, or repeated; same algorithm -> pooled)")
     e.add_argument("--policy", nargs="+", default=[], help="baselines to add: idm random")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--preset", choices=sorted(PRESETS), default=None,
@@ -55,7 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--preset", choices=sorted(PRESETS), default=None)
     r.add_argument("--backend", choices=BACKENDS, default="sumo")
-    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--out", type=Path, required=True, help="the .rrd file (open it with: rerun F.rrd)")
+    r.add_argument("--focus", default=None, metavar="AGENT",
+                   help="agent the viewer layout shows first, e.g. veh03 (default: the longest-driven ramp agent)")
+    r.add_argument("--compare", action="store_true",
+                   help="also record IDM on the same seed, in the same file (roads one above the other)")
 
     d = sub.add_parser("demo", help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
