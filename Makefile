@@ -20,12 +20,14 @@ $(STAMP): pyproject.toml
 demo: install
 	$(BIN)/pamerge demo
 
+# Two workers on two cores, one torch thread each; --dist loadfile keeps each notebook in one kernel.
+TESTENV := OMP_NUM_THREADS=1 MPLBACKEND=Agg
+
 test: install
-	$(BIN)/python -m pytest -n 2 tests
-	$(BIN)/python -m pytest -n 2 --nbval --nbval-current-env notebooks
+	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile --nbval --nbval-current-env tests notebooks
 
 test-fast: install
-	$(BIN)/python -m pytest -n 2 tests
+	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile tests
 
 lab: install
 	$(BIN)/jupyter lab notebooks

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import os
 
-import numpy as np
-import pytest
+# pytest runs two workers on two cores: one torch thread each avoids oversubscription (spin-waits
+# made the training tests several times slower). Set before torch is imported anywhere.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from pamerge.scenario import VehicleSpec
-from pamerge.sim import Snapshot
+from typing import Any, Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from pamerge.scenario import VehicleSpec  # noqa: E402
+from pamerge.sim import Snapshot  # noqa: E402
 
 
 def snapshot(n: int, time: float = 0.0, n_collisions: int = 0, **arrays: Any) -> Snapshot:
