@@ -21,7 +21,7 @@ demo: install
 	$(BIN)/pamerge demo
 
 # Two workers on two cores, one torch thread each; --dist loadfile keeps each notebook in one kernel.
-TESTENV := OMP_NUM_THREADS=1 MPLBACKEND=Agg
+TESTENV := OMP_NUM_THREADS=1
 
 test: install
 	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile --nbval --nbval-current-env tests notebooks

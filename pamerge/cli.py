@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--backend", choices=BACKENDS, default="sumo")
     r.add_argument("--out", type=Path, required=True, help="the .rrd file (open it with: rerun F.rrd)")
     r.add_argument("--focus", default=None, metavar="AGENT",
-                   help="agent the viewer layout shows first, e.g. veh03 (default: the longest-driven ramp agent)")
+                   help="agent the viewer layout shows first, e.g. veh03 (default: a ramp agent with neighbours)")
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
 
