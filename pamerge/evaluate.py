@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from pamerge.checkpoint import atomic_write
@@ -86,6 +87,8 @@ def run_episode(env: MergeEnv, policy: Policy, seed: int) -> dict[str, float]:
 
 def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dict[str, list[dict]]:
     specs, preset_dict, backend, seeds, progress = args
+    if mp.parent_process() is not None:
+        torch.set_num_threads(1)  # one thread per worker process: no oversubscription of the cores
     preset = Preset.from_dict(preset_dict)
     out: dict[str, list[dict]] = {}
     envs: dict[str, MergeEnv] = {}

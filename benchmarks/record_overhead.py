@@ -1,0 +1,171 @@
+"""What recording an episode costs: a 1000-step PA-QMIX episode with and without a rerun recording.
+
+Three loops run the same scenario seed, side by side in one run:
+
+* ``episode``: ``policy.act`` (the utility network on all N slots: Q-values and attention) and
+  ``env.step`` -- what evaluation does;
+* ``trace``: the same through :func:`pamerge.record.trace_episode`, which also keeps what a recording
+  shows (positions, neighbours, attention, Q-values, rewards) in memory;
+* ``recording``: :func:`pamerge.record.record_episode`, the trace plus writing the ``.rrd`` file.
+
+The default scenario is the paper's (16 vehicles departing over 100 s, 1000-step episodes) with
+every vehicle on the highway at the same speed and, with ``--act keep`` (default), every agent
+keeping its speed after the network has computed its Q-values and attention: nobody collides and the
+episode runs its full 1000 steps, so the timings are of a known, full-length episode. ``--act greedy``
+acts on the argmax instead (episodes may end early in a collision). Without ``--checkpoint`` the
+network has the paper's sizes and fresh weights (the cost does not depend on the weights).
+
+Timing on a shared machine is noisy: the loops run ``--repeats`` times, interleaved, and the table
+keeps each loop's fastest run; CPU is this process's CPU time (rerun's writer threads included).
+Torch runs on ``--threads`` threads (1: other load disturbs the small forward passes least).
+
+Usage::
+
+    python benchmarks/record_overhead.py
+    python benchmarks/record_overhead.py --checkpoint runs/small/policy.pt --act greedy --p-ramp 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from pamerge.config import PRESETS, ScenarioConfig
+from pamerge.env import MergeEnv
+from pamerge.nn import AgentQNetwork
+from pamerge.policies import QMIXPolicy, load_policy
+from pamerge.record import record_episode, trace_episode
+
+__all__ = ["KeepSpeed", "Timing", "scenario_from_args", "main"]
+
+KEEP_SPEED = 4  # index of 0 m/s^2 in the paper's action set
+
+
+class KeepSpeed:
+    """Runs the learned policy's network (Q-values and attention, as recorded), then keeps every speed."""
+
+    controller = "rl"
+
+    def __init__(self, inner: QMIXPolicy) -> None:
+        self.inner, self.name, self.agent = inner, inner.name, inner.agent
+
+    @property
+    def last_q(self):  # type: ignore[no-untyped-def]
+        """The inner policy's Q-values of the last call, ``(N, A)``."""
+        return self.inner.last_q
+
+    def act(self, env: MergeEnv) -> dict[str, int]:
+        """Compute what the policy would do, then return "keep the speed" for every agent."""
+        self.inner.act(env)
+        return {a: KEEP_SPEED for a in env.agents}
+
+
+@dataclass(frozen=True)
+class Timing:
+    """One loop's fastest run."""
+
+    name: str
+    steps: int
+    seconds: float
+    cpu_seconds: float
+    bytes: int = 0
+
+
+def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
+    """The paper's scenario with the arrival process and speeds of the command line."""
+    base = PRESETS["paper"].scenario
+    return ScenarioConfig(n_vehicles=args.vehicles, depart_max=args.depart_max, p_ramp=args.p_ramp,
+                          v0_highway=(args.speed, args.speed), v0_ramp=(args.speed, args.speed),
+                          max_steps=args.max_steps, window=base.window)
+
+
+def _timed(name: str, run: Callable[[], tuple[int, int]]) -> Timing:
+    start, start_cpu = time.perf_counter(), time.process_time()
+    steps, size = run()
+    return Timing(name, steps, time.perf_counter() - start, time.process_time() - start_cpu, size)
+
+
+def _table(rows: Sequence[Timing]) -> str:
+    base = rows[0]
+    head = f"{'loop':<10} {'steps':>6} {'s':>7} {'ms/step':>8} {'CPU ms/step':>11} {'x episode':>9} {'file MB':>8} {'kB/step':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        size = f"{r.bytes / 1e6:>8.2f} {r.bytes / 1e3 / r.steps:>8.1f}" if r.bytes else f"{'-':>8} {'-':>8}"
+        lines.append(f"{r.name:<10} {r.steps:>6d} {r.seconds:>7.2f} {1e3 * r.seconds / r.steps:>8.2f} "
+                     f"{1e3 * r.cpu_seconds / r.steps:>11.2f} {r.seconds / base.seconds:>9.2f} {size}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a policy.pt (default: a fresh network of the paper's sizes)")
+    parser.add_argument("--act", choices=("keep", "greedy"), default="keep",
+                        help="keep: compute Q and attention, then keep every speed; greedy: act on the argmax")
+    parser.add_argument("--vehicles", type=int, default=16, help="N, vehicles = agents per episode")
+    parser.add_argument("--depart-max", type=float, default=100.0, help="departures Uniform[0, this] s")
+    parser.add_argument("--p-ramp", type=float, default=0.0, help="share of vehicles on the merge road")
+    parser.add_argument("--speed", type=float, default=6.0, help="initial speed of every vehicle, m/s")
+    parser.add_argument("--max-steps", type=int, default=1000, help="episode length")
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved runs per loop; the fastest is kept")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--backend", choices=("sumo", "highway"), default="sumo")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = scenario_from_args(args)
+    if args.checkpoint is None:
+        paper = PRESETS["paper"]
+        policy = QMIXPolicy(AgentQNetwork(paper.model, cfg.window, cfg.n_actions), "pa-qmix", paper)
+    else:
+        policy = load_policy(args.checkpoint)
+    actor = KeepSpeed(policy) if args.act == "keep" else policy
+    env = MergeEnv(cfg, backend=args.backend, seed=args.seed)
+    out_dir = Path(tempfile.mkdtemp(prefix="pamerge-record-bench-"))
+    out = out_dir / "episode.rrd"
+
+    def episode() -> tuple[int, int]:
+        env.reset(seed=args.seed)
+        steps = 0
+        while env.agents:
+            env.step(actor.act(env))
+            steps += 1
+        return steps, 0
+
+    def trace() -> tuple[int, int]:
+        return trace_episode(actor, env, args.seed).steps, 0  # type: ignore[arg-type]
+
+    def recording() -> tuple[int, int]:
+        s = record_episode(actor, env, args.seed, out)  # type: ignore[arg-type]
+        return s.steps, s.bytes
+
+    print(f"scenario: N = {cfg.n_vehicles}, departures in [0, {cfg.depart_max:g}] s, p_ramp = {cfg.p_ramp:g}, "
+          f"v0 = {args.speed:g} m/s, max_steps = {cfg.max_steps}; policy {policy.name} "
+          f"({'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'fresh paper-size network'}), "
+          f"act = {args.act}; backend {args.backend}; torch threads {args.threads}; {args.repeats} repeats")
+    loops = {"episode": episode, "trace": trace, "recording": recording}
+    best: dict[str, Timing] = {}
+    for _ in range(args.repeats):
+        for name, run in loops.items():
+            t = _timed(name, run)
+            if name not in best or t.seconds < best[name].seconds:
+                best[name] = t
+    env.close()
+    out.unlink(missing_ok=True)
+    out_dir.rmdir()
+    print(_table([best[n] for n in loops]))
+    ratio = best["recording"].seconds / best["episode"].seconds
+    print(f"recording / episode = {ratio:.2f}x (target <= 2x); "
+          f"{best['recording'].bytes / best['recording'].steps / 1e3:.1f} kB per step")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,279 @@
+"""Recordings: a real tiny episode written to .rrd and read back with rerun's own reader.
+
+The learned policy is a fresh (untrained) PA-QMIX network saved as a policy checkpoint: recording does
+not depend on the weights, and training one would cost more than these tests together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from rerun.chunk import RrdReader
+
+from pamerge.checkpoint import CheckpointError, save_checkpoint
+from pamerge.cli import main as cli_main
+from pamerge.config import PRESETS, ScenarioConfig
+from pamerge.env import MergeEnv
+from pamerge.nn import AgentQNetwork
+from pamerge.policies import IDMPolicy, QMIXPolicy, load_policy
+from pamerge import record
+from pamerge.record import (check_seed, read_entities, read_scalars, read_tensors,
+                            record_cli, record_comparison, record_episode, show)
+from pamerge.reward import TERMS
+
+TINY = PRESETS["tiny"]
+SEED = 3
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """The tiny network's forward passes are fastest, and least disturbed by other load, on one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _save_policy(path: Path, scenario: ScenarioConfig | None = None, algo: str = "pa-qmix") -> Path:
+    torch.manual_seed(0)
+    preset = TINY if scenario is None else type(TINY)(name="custom", scenario=scenario, model=TINY.model)
+    agent = AgentQNetwork(preset.model, preset.scenario.window, preset.scenario.n_actions,
+                          attention=algo == "pa-qmix")
+    save_checkpoint(path, {"algo": algo, "preset": preset.to_dict(), "seed": 0, "episodes": 0,
+                           "agent": agent.state_dict(), "mixer": {}})
+    return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    return _save_policy(tmp_path_factory.mktemp("ck") / "policy.pt")
+
+
+def _plain_episode(policy, controller: str) -> dict:
+    """The same episode without recording: steps, agents, vehicles and rewards, counted independently."""
+    env = MergeEnv(TINY.scenario, TINY.reward, controller=controller)
+    env.reset(seed=SEED)
+    agents, vehicles, rewards = set(env.agents), set(env.agents), []
+    while env.agents:
+        agents |= set(env.agents)
+        _, r, _, _, _ = env.step(policy.act(env))
+        rewards.append(next(iter(r.values())))
+        vehicles |= {env.possible_agents[i] for i in np.flatnonzero(env.snapshot.present)}
+    env.close()
+    return {"steps": len(rewards), "agents": agents, "vehicles": vehicles, "rewards": np.array(rewards)}
+
+
+@pytest.fixture(scope="module")
+def learned(checkpoint, tmp_path_factory) -> tuple[Path, dict, record.RecordingSummary]:
+    out = tmp_path_factory.mktemp("rec") / "pa-qmix.rrd"
+    policy = load_policy(checkpoint)
+    env = MergeEnv(TINY.scenario, TINY.reward)
+    try:
+        summary = record_episode(policy, env, SEED, out)
+    finally:
+        env.close()
+    return out, _plain_episode(policy, "rl"), summary
+
+
+def test_recording_holds_road_vehicles_attention_q_and_rewards_over_every_step(learned):
+    out, plain, summary = learned
+    ents = read_entities(out)
+    k = plain["steps"]
+    assert summary.steps == k and summary.path == out and summary.bytes == out.stat().st_size
+    assert ents["/road"].static and "LineStrips2D:strips" in ents["/road"].components
+    assert {e.split("/")[2] for e in ents if e.startswith("/vehicles/")} == plain["vehicles"]
+    for v in plain["vehicles"]:
+        assert "Boxes2D:half_sizes" in ents[f"/vehicles/{v}"].components
+    assert plain["agents"]
+    for a in plain["agents"]:
+        for part, comp in (("attention/front", "Tensor:data"), ("attention/opposite", "Tensor:data"),
+                           ("received/front", "BarChart:values"), ("q", "BarChart:values"),
+                           ("action", "Scalars:scalars")):
+            assert comp in ents[f"/agents/{a}/{part}"].components, (a, part)
+    for term in TERMS:
+        assert np.array_equal(ents[f"/reward/terms/{term}"].steps, np.arange(1, k + 1))
+    # the step timeline spans exactly the env steps: states 0..K, rewards of steps 1..K
+    all_steps = np.concatenate([e.steps for e in ents.values()])
+    assert all_steps.min() == 0 and all_steps.max() == k
+    steps, total = read_scalars(out, "/reward/total")
+    assert np.array_equal(steps, np.arange(1, k + 1)) and np.allclose(total, plain["rewards"])
+    assert np.isclose(summary.reward, plain["rewards"].sum(), rtol=1e-6)
+    assert RrdReader(out).blueprints(), "the layout travels in the file"
+
+
+def test_the_viewer_loads_the_file(learned):
+    """``rerun rrd verify`` (the viewer's loader) reads every chunk, the layout included."""
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if exe is None:
+        pytest.skip("the rerun executable is not installed")
+    done = subprocess.run([exe, "rrd", "verify", str(learned[0])], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "verified without error" in done.stdout + done.stderr, done.stderr[-2000:]
+
+
+def test_attention_read_back_is_one_distribution_per_query_and_head(learned):
+    out, plain, summary = learned
+    a = summary.focus_agent
+    steps, att = read_tensors(out, f"/agents/{a}/attention/front")
+    t = TINY.scenario.window + 1
+    assert att.shape == (len(steps), TINY.model.n_heads, t, t)
+    assert np.allclose(att.sum(-1), 1.0, atol=2e-3)  # stored as float16
+    s2, got = read_tensors(out, f"/agents/{a}/received/front", "BarChart:values")
+    assert np.array_equal(s2, steps) and np.allclose(got, att.mean(axis=(1, 2)), atol=2e-3)
+    _, q = read_tensors(out, f"/agents/{a}/q", "BarChart:values")
+    _, action = read_scalars(out, f"/agents/{a}/action")
+    assert q.shape == (len(steps), TINY.scenario.n_actions) and np.array_equal(q.argmax(1), action)
+
+
+def test_idm_recording_from_the_cli_has_vehicles_and_rewards_but_no_attention(tmp_path, checkpoint):
+    out = tmp_path / "idm.rrd"
+    args = argparse.Namespace(checkpoint=checkpoint, policy="idm", seed=SEED, preset=None, backend="sumo", out=out)
+    [summary] = record_cli(args)
+    plain = _plain_episode(IDMPolicy(), "idm")
+    ents = read_entities(out)
+    assert summary.steps == plain["steps"] and summary.policy == "idm"
+    assert {e.split("/")[2] for e in ents if e.startswith("/vehicles/")} == plain["vehicles"]
+    assert not any("attention" in e or e.endswith("/q") for e in ents)
+    assert "/reward/total" in ents and all(f"/reward/terms/{t}" in ents for t in TERMS)
+    assert any(e.endswith("/neighbours") for e in ents)
+
+
+def test_comparison_puts_idm_and_the_policy_under_two_roots_of_one_file(tmp_path, checkpoint):
+    out = tmp_path / "compare.rrd"
+    idm, learned_ = record_comparison(checkpoint, SEED, out)
+    assert (idm.policy, learned_.policy) == ("idm", "pa-qmix") and idm.path == learned_.path == out
+    ents = read_entities(out)
+    assert "/idm/reward/total" in ents and "/pa-qmix/reward/total" in ents
+    assert any(e.startswith("/pa-qmix/agents/") and e.endswith("attention/front") for e in ents)
+    assert not any(e.startswith("/idm/") and "attention" in e for e in ents)
+    assert len(RrdReader(out).recordings()) == 1
+
+
+def test_vqmix_and_random_log_only_what_they_have(tmp_path):
+    vq = _save_policy(tmp_path / "vq.pt", algo="vqmix")
+    [s] = record_cli(_args(tmp_path / "vq.rrd", checkpoint=vq, seed=SEED))
+    ents = read_entities(s.path)
+    assert s.policy == "vqmix" and any(e.endswith("/q") for e in ents) and not any("attention" in e for e in ents)
+    [s] = record_cli(_args(tmp_path / "random.rrd", policy="random", preset="tiny", seed=SEED))
+    ents = read_entities(s.path)
+    assert s.focus_agent is None and not any(e.endswith("/q") or "attention" in e for e in ents)
+    assert any(e.endswith("/action") for e in ents) and "/reward/total" in ents
+
+
+def test_show_streams_into_the_notebook_widget_without_a_browser(learned):
+    viewer = show(learned[2], height=300)
+    assert type(viewer).__name__ == "Viewer"
+
+
+def _view_origins(path: Path) -> list[str]:
+    """The origins of the views of the layout stored in a recording file."""
+    reader = RrdReader(path)
+    origins = []
+    for chunk in reader.store(store=reader.blueprints()[0]).stream():
+        batch = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in batch.schema.names:
+            origins += [o for row in batch.column("ViewBlueprint:space_origin").to_pylist() for o in row or []]
+    return origins
+
+
+def test_layout_opens_on_the_road_and_the_chosen_agents_views(tmp_path, checkpoint, learned):
+    out, _, summary = learned
+    origins = _view_origins(out)
+    assert "/" in origins  # the road view
+    assert f"/agents/{summary.focus_agent}/attention/front" in origins
+    assert f"/agents/{summary.focus_agent}/q" in origins
+    assert summary.focus_agent in {"veh%02d" % i for i in range(TINY.scenario.n_vehicles)}
+    compare = tmp_path / "compare.rrd"
+    record_comparison(checkpoint, SEED, compare, focus_agent="veh02")
+    origins = _view_origins(compare)
+    assert {"/idm", "/pa-qmix", "/pa-qmix/agents/veh02/attention/opposite"} <= set(origins)
+
+
+# -- bad input: a clear error before the episode, and no file left behind ------------------------------
+@pytest.fixture
+def no_episode(monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("the episode ran although the input was bad")
+    monkeypatch.setattr(record, "trace_episode", fail)
+
+
+def _args(out: Path, **kw) -> argparse.Namespace:
+    base = dict(checkpoint=None, policy="checkpoint", seed=0, preset=None, backend="sumo", out=out)
+    return argparse.Namespace(**{**base, **kw})
+
+
+def test_missing_or_incompatible_checkpoints_are_refused_clearly(tmp_path, no_episode):
+    out = tmp_path / "x.rrd"
+    with pytest.raises(CheckpointError, match="does not exist"):
+        record_cli(_args(out, checkpoint=tmp_path / "nope.pt"))
+    with pytest.raises(ValueError, match="needs --checkpoint"):
+        record_cli(_args(out))
+    other = _save_policy(tmp_path / "w5.pt", ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=200, window=5))
+    with pytest.raises(ValueError, match="w = 5"):
+        record_cli(_args(out, checkpoint=other, preset="tiny"))
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="truncated or corrupted"):
+        record_cli(_args(out, checkpoint=broken))
+    assert not out.exists()
+    assert cli_main(["record", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("seed", [-1, 2**31, 1.5, True, "3"])
+def test_seed_out_of_range_names_the_value(tmp_path, seed, no_episode):
+    out = tmp_path / "x.rrd"
+    with pytest.raises(ValueError, match=r"seed = .*\[0, 2\*\*31\)") as err:
+        record_cli(_args(out, policy="idm", seed=seed))
+    assert repr(seed) in str(err.value) and not out.exists()
+    assert check_seed(2**31 - 1) == 2**31 - 1
+
+
+def test_unwritable_output_fails_before_the_episode(tmp_path, no_episode):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for out, message in ((blocker / "x.rrd", "cannot write there"), (tmp_path, "end in .rrd"),
+                         (tmp_path / "x.txt", "end in .rrd")):
+        with pytest.raises(ValueError, match=message):
+            record_cli(_args(out, policy="idm"))
+    folder = tmp_path / "folder.rrd"
+    folder.mkdir()
+    with pytest.raises(ValueError, match="is a directory"):
+        record_cli(_args(folder, policy="idm"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.rrd"]
+
+
+def test_a_crash_while_writing_leaves_no_half_file(tmp_path, monkeypatch):
+    out = tmp_path / "x.rrd"
+    out.write_bytes(b"the previous recording")
+
+    def crash(self):
+        self.rewards()
+        raise RuntimeError("disk on fire")
+    monkeypatch.setattr(record._Writer, "write", crash)
+    env = MergeEnv(TINY.scenario, TINY.reward, controller="idm")
+    try:
+        with pytest.raises(RuntimeError, match="disk on fire"):
+            record_episode(IDMPolicy(), env, SEED, out)
+    finally:
+        env.close()
+    assert out.read_bytes() == b"the previous recording"
+    assert [p.name for p in tmp_path.iterdir()] == ["x.rrd"]
+
+
+def test_policy_and_env_must_agree_and_focus_must_be_an_agent(tmp_path, checkpoint):
+    policy: QMIXPolicy = load_policy(checkpoint)
+    env = MergeEnv(TINY.scenario, TINY.reward, controller="idm")
+    try:
+        with pytest.raises(ValueError, match="controller"):
+            record_episode(policy, env, SEED, tmp_path / "x.rrd")
+        with pytest.raises(ValueError, match="focus_agent = 'veh99'"):
+            record_episode(IDMPolicy(), env, SEED, tmp_path / "x.rrd", focus_agent="veh99")
+    finally:
+        env.close()
+    assert not (tmp_path / "x.rrd").exists()
