@@ -104,7 +104,9 @@ def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dic
                                                         controller=policy.controller)}
                 env = envs[policy.controller]
                 for s in seeds:
-                    out.setdefault(spec.key, []).append(run_episode(env, policy, s))
+                    row = run_episode(env, policy, s)
+                    row["source"] = spec.checkpoint or spec.name   # which checkpoint (training seed) it was
+                    out.setdefault(spec.key, []).append(row)
                     bar.update()
     finally:
         for e in envs.values():
@@ -113,13 +115,24 @@ def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dic
 
 
 def summarise(episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, float]]]:
-    """``{label: {metric: {"mean", "ci95", "n"}}}`` over each label's episodes."""
+    """``{label: {metric: {"mean", "ci95", "n", "episodes", "sources"}}}``.
+
+    The unit is the scenario: when a label pools several checkpoints (training seeds), their episodes
+    on the same scenario seed are averaged first, so ``n`` is the number of scenarios and the 95% CI
+    is not narrowed by repeating a scenario once per checkpoint.
+    """
     summary = {}
     for key, rows in episodes.items():
+        by_seed: dict[int, list[dict]] = {}
+        for r in rows:
+            by_seed.setdefault(int(r["seed"]), []).append(r)
+        sources = len({r.get("source") for r in rows})
         summary[key] = {}
         for m in SUMMARY_METRICS:
-            mean, half = confidence_interval([r[m] for r in rows])
-            summary[key][m] = {"mean": mean, "ci95": half, "n": len(rows)}
+            per_scenario = [float(np.mean([r[m] for r in group])) for group in by_seed.values()]
+            mean, half = confidence_interval(per_scenario)
+            summary[key][m] = {"mean": mean, "ci95": half, "n": len(per_scenario), "episodes": len(rows),
+                               "sources": sources}
     return summary
 
 

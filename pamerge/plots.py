@@ -92,8 +92,9 @@ def evaluation_comparison(result: Mapping, labels: Sequence[str] | None = None,
             ax.bar(k, s["mean"], color=color, alpha=0.5, width=0.7)
         ax.set_xticks(range(len(labels)), labels, rotation=20)
         ax.set_title(title)
-    n = len(next(iter(episodes.values())))
-    fig.suptitle(f"held-out evaluation, {n} episodes per policy (bars: mean, whiskers: 95% CI)", fontsize=10)
+    first = result["summary"][labels[0]]["reward"]
+    fig.suptitle(f"held-out evaluation on {first['n']} scenarios (dots: episodes of every checkpoint; bars: mean, "
+                 f"whiskers: 95% CI over scenarios)", fontsize=10)
     return _finish(fig, out)
 
 
@@ -101,12 +102,15 @@ def summary_table(result: Mapping, metrics: Sequence[str] = ("reward", "mean_spe
                                                              "mean_speed_ramp", "fuel_g", "collisions",
                                                              "collision_free", "arrivals", "waiting_time"),
                   digits: int = 2) -> str:
-    """A Markdown table of ``mean ± ci95`` per policy and metric."""
-    head = "| policy | n | " + " | ".join(metrics) + " |"
-    lines = [head, "|" + " --- |" * (len(metrics) + 2)]
+    """A Markdown table of ``mean ± ci95`` per policy and metric (n = scenarios; learned policies are
+    averaged over their checkpoints on each scenario first)."""
+    head = "| policy | n | checkpoints | " + " | ".join(metrics) + " |"
+    lines = [head, "|" + " --- |" * (len(metrics) + 3)]
     for label, s in result["summary"].items():
         cells = [f"{s[m]['mean']:.{digits}f} ± {s[m]['ci95']:.{digits}f}" for m in metrics]
-        lines.append(f"| {label} | {s[metrics[0]]['n']} | " + " | ".join(cells) + " |")
+        first = s[metrics[0]]
+        ckpts = first.get("sources", 1) if label not in ("idm", "random") else "-"
+        lines.append(f"| {label} | {first['n']} | {ckpts} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

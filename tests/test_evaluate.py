@@ -89,3 +89,13 @@ def test_evaluate_cli_writes_json_and_rejects_bad_input(policy_file, tmp_path, c
     assert "--checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_pooled_checkpoints_are_averaged_per_scenario(policy_file):
+    spec = PolicySpec("pa-qmix", str(policy_file))
+    res = evaluate([spec, spec], QUICK, 2, progress=False)
+    s = res["summary"]["pa-qmix"]["reward"]
+    assert (s["n"], s["episodes"]) == (2, 4)          # 2 scenarios, each run once per checkpoint
+    single = evaluate([spec], QUICK, 2, progress=False)["summary"]["pa-qmix"]["reward"]
+    assert s["mean"] == pytest.approx(single["mean"]) and s["ci95"] == pytest.approx(single["ci95"])
+    assert all(r["source"] == str(policy_file) for r in res["episodes"]["pa-qmix"])

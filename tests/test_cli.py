@@ -1,0 +1,35 @@
+"""The ``pamerge`` command line: train, resume, demo, and one-line errors for bad input."""
+
+import csv
+
+from pamerge.cli import main
+
+
+def test_train_cli_then_resume_to_more_episodes(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--preset", "tiny", "--episodes", "1", "--seed", "4", "--out", str(out), "--no-progress"]) == 0
+    assert main(["train", "--preset", "tiny", "--episodes", "2", "--seed", "4", "--out", str(out), "--no-progress",
+                 "--resume"]) == 0
+    with open(out / "metrics.csv") as fh:
+        assert [r["episode"] for r in csv.DictReader(fh)] == ["0", "1"]
+    assert main(["train", "--preset", "tiny", "--out", str(out)]) == 2          # refuses to overwrite a run
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_bad_values_end_with_a_one_line_error(tmp_path, capsys):
+    assert main(["train", "--preset", "tiny", "--seed", "-3", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pamerge: error: seed = -3") and err.count("\n") == 1
+    assert main(["train", "--preset", "tiny", "--episodes", "0", "--out", str(tmp_path / "y")]) == 2
+    assert "episodes = 0" in capsys.readouterr().err
+
+
+def test_demo_writes_figures_and_summary(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--preset", "tiny", "--episodes", "1", "--eval-episodes", "2", "--out", str(out)]) == 0
+    for name in ("training_curves.png", "training_curves.svg", "evaluation.png", "evaluation.svg",
+                 "evaluation.json", "summary.md"):
+        assert (out / name).exists(), name
+    summary = (out / "summary.md").read_text()
+    for policy in ("pa-qmix", "vqmix", "idm", "random"):
+        assert f"| {policy} | 2 |" in summary
