@@ -77,7 +77,7 @@ def test_figures_and_table(policy_file, tmp_path):
         assert (tmp_path / f"{stem}.png").stat().st_size > 1000
         assert (tmp_path / f"{stem}.svg").read_text().startswith("<?xml")
     table = summary_table(res)
-    assert table.splitlines()[0].startswith("| policy | n | reward")
+    assert table.splitlines()[0].startswith("| policy | n | checkpoints | reward")
     assert "| idm | 2 |" in table
 
 
