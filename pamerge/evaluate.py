@@ -150,8 +150,12 @@ def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, back
     if len(jobs) == 1:
         parts = [_run_specs(jobs[0])]
     else:
-        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+        pool = mp.get_context("spawn").Pool(len(jobs))
+        try:
             parts = pool.map(_run_specs, jobs)
+        finally:
+            pool.close()   # close + join (not the context manager's terminate): no leaked semaphores
+            pool.join()
     merged: dict[str, list[dict]] = {}
     for part in parts:
         for key, rows in part.items():
