@@ -124,6 +124,10 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
                 old.unlink()
         _write_csv(out / "metrics.csv", rows)
 
+    # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
+    # thread count makes a seed give the same numbers on every machine (reductions depend on it).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     bar = tqdm(range(start, total), initial=start, total=total, disable=not progress, desc=f"{algo} seed {seed}")
     try:
         for ep in bar:
@@ -166,6 +170,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     finally:
         env.close()
         bar.close()
+        torch.set_num_threads(threads)
     save_checkpoint(out / "policy.pt", {"algo": algo, "preset": preset.to_dict(), "seed": seed,
                                         "episodes": total, "agent": learner.agent.state_dict(),
                                         "mixer": learner.mixer.state_dict()})
