@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true")
 
     e = sub.add_parser("evaluate", help="evaluate policies on held-out scenario seeds")
-    e.add_argument("--checkpoint", type=Path, action="extend", nargs="+", default=[],
-                   help="policy.pt/checkpoint.pt files (several, or repeated; same algorithm -> pooled)")
+    e.add_argument("--checkpoint", action="extend", nargs="+", default=[], metavar="[LABEL=]PATH",
+                   help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
+                        "by default the algorithm, so training seeds of one algorithm are pooled")
     e.add_argument("--policy", nargs="+", default=[], help="baselines to add: idm random")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--preset", choices=sorted(PRESETS), default=None,
@@ -90,9 +91,10 @@ def _evaluate(a: argparse.Namespace) -> None:
 
     specs = []
     preset = get_preset(a.preset) if a.preset else None
-    for ck in a.checkpoint:
+    for arg in a.checkpoint:
+        label, _, ck = arg.rpartition("=") if "=" in arg else ("", "", arg)
         data = load_checkpoint(ck)
-        specs.append(PolicySpec(data["algo"], str(ck)))
+        specs.append(PolicySpec(data["algo"], ck, label or None))
         preset = preset or Preset.from_dict(data["preset"])
     for name in a.policy:
         if name in ("pa-qmix", "vqmix"):

@@ -33,3 +33,14 @@ def test_demo_writes_figures_and_summary(tmp_path, capsys):
     summary = (out / "summary.md").read_text()
     for policy in ("pa-qmix", "vqmix", "idm", "random"):
         assert f"| {policy} | 2 |" in summary
+
+
+def test_evaluate_groups_checkpoints_by_label(tmp_path):
+    import json
+
+    run = tmp_path / "run"
+    assert main(["train", "--preset", "tiny", "--episodes", "1", "--out", str(run), "--no-progress"]) == 0
+    out = tmp_path / "res.json"
+    assert main(["evaluate", "--preset", "tiny", "--episodes", "1", "--out", str(out),
+                 "--checkpoint", str(run / "policy.pt"), f"mine={run / 'policy.pt'}"]) == 0
+    assert sorted(json.loads(out.read_text())["summary"]) == ["mine", "pa-qmix"]
