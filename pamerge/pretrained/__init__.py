@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PRETRAINED_DIR", "run_dirs", "policy_path", "evaluation_path", "load_evaluation"]
+__all__ = ["PRETRAINED_DIR", "run_dirs", "policy_path", "evaluation_path", "load_evaluation", "load_cross_simulator"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent
 
@@ -49,3 +49,8 @@ def evaluation_path(preset: str = "small") -> Path:
 def load_evaluation(preset: str = "small") -> dict[str, Any]:
     """The shipped evaluation result as a dict (see :func:`pamerge.evaluate.evaluate`)."""
     return json.loads(evaluation_path(preset).read_text())
+
+
+def load_cross_simulator(preset: str = "small") -> dict[str, Any]:
+    """Summaries of the same policies evaluated in SUMO and in highway-env (``{"sumo", "highway", ...}``)."""
+    return json.loads((_folder(preset) / "cross_simulator.json").read_text())
