@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
         n = 0
         while env.agents and steps < a.steps:
             acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, a.eps, rng)
-            _, rew, *_ = env.step({ag: int(acts[env._slot[ag]]) for ag in env.agents})
+            _, rew, *_ = env.step(env.actions_from_slots(acts))
             replay.set_outcome(j, np.maximum(acts, 0), next(iter(rew.values())), not env.agents)
             j = replay.add_record(episodes, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
             present.append(int(env.alive.sum()))

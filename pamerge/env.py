@@ -180,6 +180,14 @@ class MergeEnv(ParallelEnv):
                 self._finished[self._slot[a]] = True
         return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, terms))
 
+    def actions_from_slots(self, per_slot: np.ndarray) -> dict[str, int]:
+        """The actions dict for ``env.agents`` from an ``(N,)`` array indexed by slot (learning code's layout)."""
+        return {a: int(per_slot[self._slot[a]]) for a in self.agents}
+
+    def slot(self, agent: str) -> int:
+        """The fixed slot (index in ``0..N-1``) of ``agent``."""
+        return self._slot[agent]
+
     def state(self) -> np.ndarray:
         """The mixer's global state: all N slots' information states, concatenated (zeros when absent)."""
         return self.obs_array.reshape(-1).copy()

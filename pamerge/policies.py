@@ -51,7 +51,7 @@ class QMIXPolicy:
                              f"w = {env.scenario.window}")
         self.last_q = self.agent(torch.from_numpy(env.obs_array)).numpy()   # (N, A)
         best = self.last_q.argmax(-1)
-        return {a: int(best[env._slot[a]]) for a in env.agents}
+        return env.actions_from_slots(best)
 
 
 class IDMPolicy:

@@ -212,7 +212,7 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
     seed = check_seed(seed)
     _check_policy(policy, env)
     env.reset(seed=seed)
-    cfg, slot = env.scenario, env._slot
+    cfg, slot = env.scenario, env.slot
     names = list(env.possible_agents)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ("time", "present", "centre", "speed", "collided", "front",
                                                          "opposite", "alive", "action", "terms", "q", "front_att",
@@ -226,7 +226,7 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
         centre = np.stack([snap.x - 0.5 * cfg.vehicle_length * np.cos(heading),
                            snap.y - 0.5 * cfg.vehicle_length * np.sin(heading)], -1)  # (N, 2) m
         alive = np.zeros(len(names), dtype=bool)
-        alive[[slot[a] for a in env.agents]] = True
+        alive[[slot(a) for a in env.agents]] = True
         for key, value in (("time", snap.time), ("present", snap.present.copy()), ("centre", centre),
                            ("speed", snap.v.copy()), ("collided", hit.copy()), ("front", env.front.copy()),
                            ("opposite", env.opposite.copy()), ("alive", alive)):
@@ -237,7 +237,7 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
         actions = policy.act(env)
         chosen = np.full(len(names), -1)
         for a, act in actions.items():
-            chosen[slot[a]] = int(act)
+            chosen[slot(a)] = int(act)
         rows["action"].append(chosen)
         q = getattr(policy, "last_q", None)
         if q is not None:

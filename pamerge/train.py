@@ -139,7 +139,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
             losses: list[float] = []
             while env.agents:
                 acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, eps, rng)   # (N,)
-                _, rewards, _, _, _ = env.step({a: int(acts[env._slot[a]]) for a in env.agents})
+                _, rewards, _, _, _ = env.step(env.actions_from_slots(acts))
                 reward = next(iter(rewards.values()))
                 # Terminal (no bootstrap): a collision, or every vehicle gone before the time limit.
                 done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < sc.max_steps)

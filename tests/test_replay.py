@@ -18,7 +18,7 @@ def _fill(env: MergeEnv, buf: ReplayBuffer, episodes: int, seed: int = 0):
         while env.agents:
             obs, alive = env.obs_array.copy(), env.alive.copy()
             acts = np.where(alive, rng.integers(0, 9, size=len(alive)), 0)
-            _, rew, *_ = env.step({a: int(acts[env._slot[a]]) for a in env.agents})
+            _, rew, *_ = env.step(env.actions_from_slots(acts))
             r = next(iter(rew.values()))
             done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < env.scenario.max_steps)
             buf.set_outcome(j, acts, r, done)
