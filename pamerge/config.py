@@ -35,8 +35,9 @@ __all__ = [
 #: The paper's action set (Table I): accelerations in m/s^2, one per ``Discrete(9)`` action.
 ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 6.0)
 
-#: Simulators that can run the merge.
-BACKENDS: tuple[str, ...] = ("sumo", "highway")
+#: Simulators that can run the merge: SUMO, highway-env mirroring SUMO's dynamics ("highway"), and
+#: highway-env with its own dynamics ("highway-native", pamerge.highway.native).
+BACKENDS: tuple[str, ...] = ("sumo", "highway", "highway-native")
 
 
 def _fail(owner: object, name: str, value: Any, allowed: str) -> None:

@@ -47,7 +47,7 @@ CONTROLLERS = ("rl", "idm")
 
 
 def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, connection: str = "libsumo") -> Simulator:
-    """The simulator for ``backend`` (``"sumo"`` or ``"highway"``); the one place a name becomes a class."""
+    """The simulator for ``backend`` (one of ``BACKENDS``); the one place a name becomes a class."""
     if backend == "sumo":
         from pamerge.sumo import SumoSimulator
 
@@ -58,6 +58,12 @@ def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, conn
         from pamerge.highway import HighwaySimulator
 
         return HighwaySimulator(cfg)
+    if backend == "highway-native":
+        if gui:
+            raise ValueError("gui=True is only available with backend='sumo' (sumo-gui)")
+        from pamerge.highway import NativeHighwaySimulator
+
+        return NativeHighwaySimulator(cfg)
     raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
 
 

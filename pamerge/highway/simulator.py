@@ -297,13 +297,6 @@ class HighwaySimulator:
         """
         if self._road is None:
             raise RuntimeError("nothing to draw: call start() first")
-        import pygame
-        from highway_env.road.graphics import RoadGraphics, WorldSurface
+        from pamerge.highway.drawing import render_road
 
-        surface = WorldSurface((width, height), 0, pygame.Surface((width, height)))
-        surface.scaling = scaling
-        cx, cy = centre if centre is not None else (self.cfg.highway_length / 2, -self.cfg.lane_width)
-        surface.move_display_window_to(np.array([cx, -cy]))
-        RoadGraphics.display(self._road.road, surface)
-        RoadGraphics.display_traffic(self._road.road, surface, offscreen=True)
-        return np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2)).copy()  # (W, H, C) -> (H, W, C)
+        return render_road(self._road.road, self.cfg, width, height, scaling, centre)

@@ -1,0 +1,133 @@
+"""Why vehicles collide: each collision classified by where and between whom it happened.
+
+Three causes, read from the :class:`pamerge.sim.Snapshot` of the step in which the collision happened
+(every backend fills the same ``collided`` flags, path coordinates ``s`` and ``road`` codes, so SUMO
+and both highway-env ports are classified alike):
+
+* ``"merge"`` -- a vehicle from the merge road and one from the highway, with the merging one still
+  before the merge point or less than ``merge_zone`` m past it (cutting in, or being hit while cutting in);
+* ``"merge-road queue"`` -- two merge-road vehicles, the rear one still on the merge road (a queue at the
+  merge running into itself);
+* ``"highway rear-end"`` -- every other pair: two highway vehicles, or a merged vehicle hit (or hitting)
+  well after the merge.
+
+A snapshot says which vehicles collided, not with whom; pairs are rebuilt by matching each collided
+vehicle to its nearest collided neighbour (exact for the usual single collision; for simultaneous ones it
+is the natural reading, as colliding vehicles touch).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from pamerge.sim import ROAD_RAMP, Snapshot
+
+__all__ = ["CAUSES", "MERGE_ZONE", "collision_pairs", "classify_collisions", "episode_collision_causes",
+           "count_causes", "evaluate_with_causes"]
+
+CAUSES: tuple[str, ...] = ("highway rear-end", "merge", "merge-road queue")
+"""The collision causes, in table order."""
+
+MERGE_ZONE = 20.0
+"""A merge-road vehicle counts as still merging until its front is this far past the merge point, m
+(four vehicle lengths; SUMO's junction is 20 m long)."""
+
+
+def collision_pairs(snap: Snapshot) -> list[tuple[int, int]]:
+    """The colliding pairs of ``snap`` as slot pairs ``(i, j)``, ``i < j``, nearest collided vehicles first.
+
+    A collided vehicle with no collided partner left (an odd one out) is paired with its nearest collided
+    vehicle again, so every collided vehicle is in at least one pair.
+    """
+    idx = np.flatnonzero(snap.collided & snap.present)
+    if len(idx) < 2:
+        return []
+    xy = np.stack([snap.x[idx], snap.y[idx]], axis=1)                               # (K, 2) m
+    dist = np.linalg.norm(xy[:, None] - xy[None, :], axis=-1) + np.diag(np.full(len(idx), np.inf))  # (K, K)
+    pairs, free = [], set(range(len(idx)))
+    for flat in np.argsort(dist, axis=None):                 # closest pairs first
+        a, b = divmod(int(flat), len(idx))
+        if a < b and a in free and b in free:
+            pairs.append((int(idx[a]), int(idx[b])))
+            free -= {a, b}
+    for a in sorted(free):                                   # odd one out: its nearest partner
+        b = int(np.argmin(dist[a]))
+        pairs.append(tuple(sorted((int(idx[a]), int(idx[b])))))
+    return pairs
+
+
+def classify_collisions(snap: Snapshot, from_ramp: np.ndarray, merge_position: float,
+                        merge_zone: float = MERGE_ZONE) -> list[str]:
+    """One cause (from :data:`CAUSES`) per colliding pair of ``snap`` (see the module docstring).
+
+    ``from_ramp`` ``(N,)`` bool: the vehicle's route starts on the merge road (``VehicleSpec.route == "M"``);
+    ``merge_position`` the merge point's path coordinate, m.
+    """
+    from_ramp = np.asarray(from_ramp, dtype=bool)
+    if from_ramp.shape != snap.present.shape:
+        raise ValueError(f"from_ramp has shape {from_ramp.shape}; the snapshot has {snap.present.shape[0]} slots")
+    causes = []
+    for i, j in collision_pairs(snap):
+        rear = i if snap.s[i] <= snap.s[j] else j
+        if from_ramp[i] != from_ramp[j]:
+            ramp = i if from_ramp[i] else j
+            causes.append("merge" if snap.s[ramp] < merge_position + merge_zone else "highway rear-end")
+        elif from_ramp[i] and snap.road[rear] == ROAD_RAMP:
+            causes.append("merge-road queue")
+        else:
+            causes.append("highway rear-end")
+    return causes
+
+
+def episode_collision_causes(env: Any) -> list[str]:
+    """The causes of the collisions in the last step of ``env`` (a :class:`pamerge.env.MergeEnv`).
+
+    A collision ends the episode, so after an episode this classifies the collision that ended it (empty
+    if there was none).
+    """
+    from_ramp = np.array([v.route == "M" for v in env.vehicles], dtype=bool)
+    return classify_collisions(env.snapshot, from_ramp, env.scenario.merge_position)
+
+
+def count_causes(rows: Sequence[dict]) -> dict[str, int]:
+    """``{cause: number of collisions}`` over episode rows that carry a ``"causes"`` list."""
+    out = dict.fromkeys(CAUSES, 0)
+    for row in rows:
+        for cause in row.get("causes", []):
+            out[cause] += 1
+    return out
+
+
+def evaluate_with_causes(specs: Sequence[Any], preset: Any, episodes: int, backend: str = "sumo",
+                         progress: bool = True) -> dict[str, Any]:
+    """:func:`pamerge.evaluate.evaluate`'s result for ``specs`` on one backend, in this process, with each
+    episode row also carrying its collision ``"causes"`` and the result a ``"causes"`` table per label.
+
+    Same held-out seeds, same episodes and the same summary as ``pamerge evaluate`` (libsumo allows one
+    simulation per process: run SUMO and highway-env evaluations in separate processes).
+    """
+    from tqdm.auto import tqdm
+
+    from pamerge.env import MergeEnv
+    from pamerge.evaluate import eval_seeds, run_episode, summarise
+
+    seeds = eval_seeds(episodes)
+    rows: dict[str, list[dict]] = {}
+    with tqdm(total=len(specs) * len(seeds), disable=not progress, desc=f"evaluate ({backend})") as bar:
+        for spec in specs:
+            policy = spec.build(seed=0)
+            env = MergeEnv(preset.scenario, preset.reward, backend, controller=policy.controller)
+            try:
+                for s in seeds:
+                    row = run_episode(env, policy, s)
+                    row["source"] = spec.checkpoint or spec.name
+                    row["causes"] = episode_collision_causes(env)
+                    rows.setdefault(spec.key, []).append(row)
+                    bar.update()
+            finally:
+                env.close()
+    return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
+                       "policies": [vars(s) for s in specs]},
+            "episodes": rows, "summary": summarise(rows), "causes": {k: count_causes(r) for k, r in rows.items()}}

@@ -1,0 +1,73 @@
+"""Collision causes (pamerge.collisions) on hand-made snapshots, and on a real SUMO collision."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from pamerge.collisions import CAUSES, classify_collisions, collision_pairs, count_causes
+from pamerge.sim import ROAD_HIGHWAY, ROAD_RAMP, Snapshot
+
+MERGE = 200.0
+H, R = ROAD_HIGHWAY, ROAD_RAMP
+
+
+def test_highway_rear_end(make_snapshot: Callable[..., Snapshot]) -> None:
+    snap = make_snapshot(3, x=[50.0, 45.5, 300.0], s=[50.0, 45.5, 300.0], road=[H, H, H],
+                         collided=[True, True, False], n_collisions=1)
+    assert collision_pairs(snap) == [(0, 1)]
+    assert classify_collisions(snap, np.array([False, False, False]), MERGE) == ["highway rear-end"]
+
+
+def test_merge_cut_in_and_hit_while_merging(make_snapshot: Callable[..., Snapshot]) -> None:
+    # a ramp vehicle 8 m before the merge point touching a lane-0 vehicle
+    snap = make_snapshot(2, x=[192.0, 190.0], y=[-1.0, 0.0], s=[192.0, 190.0], road=[R, H], collided=[True, True])
+    assert classify_collisions(snap, np.array([True, False]), MERGE) == ["merge"]
+    # just merged (10 m past the point), hit from behind by a highway vehicle: still the merge
+    snap = make_snapshot(2, x=[210.0, 205.5], s=[210.0, 205.5], road=[H, H], collided=[True, True])
+    assert classify_collisions(snap, np.array([True, False]), MERGE) == ["merge"]
+    # 60 m past the merge it is an ordinary rear-end
+    snap = make_snapshot(2, x=[260.0, 255.5], s=[260.0, 255.5], road=[H, H], collided=[True, True])
+    assert classify_collisions(snap, np.array([True, False]), MERGE) == ["highway rear-end"]
+
+
+def test_merge_road_queue(make_snapshot: Callable[..., Snapshot]) -> None:
+    snap = make_snapshot(2, x=[180.0, 175.5], y=[-2.0, -2.5], s=[180.0, 175.5], road=[R, R], collided=[True, True])
+    assert classify_collisions(snap, np.array([True, True]), MERGE) == ["merge-road queue"]
+
+
+def test_two_collisions_pair_by_distance(make_snapshot: Callable[..., Snapshot]) -> None:
+    snap = make_snapshot(4, x=[50.0, 190.0, 46.0, 186.0], y=[0.0, -1.0, 0.0, -2.0], s=[50.0, 190.0, 46.0, 186.0],
+                         road=[H, R, H, R], collided=[True] * 4, n_collisions=2)
+    assert collision_pairs(snap) == [(0, 2), (1, 3)]          # nearest first: 4 m, then 4.1 m
+    causes = classify_collisions(snap, np.array([False, True, False, True]), MERGE)
+    assert causes == ["highway rear-end", "merge-road queue"]
+    assert count_causes([{"causes": causes}, {"causes": []}, {}]) == {
+        "highway rear-end": 1, "merge": 0, "merge-road queue": 1}
+    assert set(count_causes([])) == set(CAUSES)
+
+
+def test_no_collision_and_bad_shape(make_snapshot: Callable[..., Snapshot]) -> None:
+    snap = make_snapshot(2, x=[1.0, 2.0])
+    assert collision_pairs(snap) == [] and classify_collisions(snap, np.array([False, True]), MERGE) == []
+    with pytest.raises(ValueError, match="shape"):
+        classify_collisions(snap, np.array([True]), MERGE)
+
+
+@pytest.mark.parametrize("backend", ["sumo", "highway-native"])
+def test_real_rear_end_is_classified(backend: str, spec: Callable[..., object]) -> None:
+    from pamerge.collisions import episode_collision_causes
+    from pamerge.config import ScenarioConfig
+    from pamerge.env import MergeEnv
+
+    env = MergeEnv(ScenarioConfig(n_vehicles=2, max_steps=300), backend=backend)
+    try:
+        env.reset(seed=0, options={"vehicles": [spec(0, "HW", 0, 0.0, 5.0), spec(1, "HW", 0, 3.0, 25.0)]})
+        while env.agents:                       # everyone keeps its speed: the fast one runs into the slow one
+            env.step({a: 4 for a in env.agents})
+        assert env.episode_metrics()["collisions"] >= 1
+        assert episode_collision_causes(env) == ["highway rear-end"]
+    finally:
+        env.close()
