@@ -7,6 +7,7 @@ one function each module offers for it; bad values end with a one-line error, no
 from __future__ import annotations
 
 import argparse
+import json
 import runpy
 import sys
 import time
@@ -49,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--backend", choices=BACKENDS, default="sumo")
     e.add_argument("--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)")
     e.add_argument("--out", type=Path, required=True, help="JSON file")
+    e.add_argument("--causes", action="store_true",
+                   help="also classify every collision (pamerge.collisions); runs in this process, ignores --workers")
 
     r = sub.add_parser("record", help="record one episode into a rerun .rrd file")
     r.add_argument("--checkpoint", type=Path, default=None)
@@ -102,9 +105,16 @@ def _evaluate(a: argparse.Namespace) -> None:
         specs.append(PolicySpec(name))
     if not specs:
         raise ValueError("nothing to evaluate: give --checkpoint PATH and/or --policy idm random")
-    result = evaluate(specs, preset or get_preset("small"), a.episodes, backend=a.backend, workers=a.workers)
+    if a.causes:
+        from pamerge.collisions import evaluate_with_causes
+
+        result = evaluate_with_causes(specs, preset or get_preset("small"), a.episodes, backend=a.backend)
+    else:
+        result = evaluate(specs, preset or get_preset("small"), a.episodes, backend=a.backend, workers=a.workers)
     write_json(result, a.out)
     print(summary_table(result))
+    if a.causes:
+        print("collision causes:", json.dumps(result["causes"]))
     print(f"written to {a.out}")
 
 
