@@ -12,7 +12,7 @@ import numpy as np
 
 from pamerge.config import ScenarioConfig
 
-__all__ = ["render_road"]
+__all__ = ["render_road", "episode_frames", "save_gif"]
 
 
 def render_road(road: Any, cfg: ScenarioConfig, width: int = 1000, height: int = 150, scaling: float = 2.5,
@@ -32,3 +32,39 @@ def render_road(road: Any, cfg: ScenarioConfig, width: int = 1000, height: int =
     RoadGraphics.display(road, surface)
     RoadGraphics.display_traffic(road, surface, offscreen=True)
     return np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2)).copy()  # (W, H, C) -> (H, W, C)
+
+
+def episode_frames(env: Any, policy: Any, seed: int, every: int = 3, width: int = 800, height: int = 110,
+                   scaling: float = 3.6, centre: tuple[float, float] | None = None) -> list[np.ndarray]:
+    """One episode of ``policy`` in ``env`` (a :class:`pamerge.env.MergeEnv` on a highway-env backend),
+    drawn by highway-env every ``every`` decisions: a list of ``(height, width, 3)`` uint8 frames.
+
+    The default view (800 px at 3.6 px/m) spans x from about 89 to 311 m: the merge road and the merge.
+    """
+    if not hasattr(env.sim, "render"):
+        raise ValueError(f"backend {env.backend!r} cannot be drawn by highway-env: use 'highway' or 'highway-native'")
+    if not isinstance(every, int) or every < 1:
+        raise ValueError(f"every = {every!r} is invalid: must be an integer >= 1")
+    view = centre if centre is not None else (env.scenario.merge_position, -env.scenario.lane_width)
+    env.reset(seed=seed)
+    frames = [env.sim.render(width, height, scaling, view)]
+    while env.agents:
+        env.step(policy.act(env))
+        if env.t % every == 0 or not env.agents:
+            frames.append(env.sim.render(width, height, scaling, view))
+    return frames
+
+
+def save_gif(frames: list[np.ndarray], path: Any, fps: float = 10.0, colours: int = 32) -> int:
+    """Write ``frames`` as a looping GIF of at most ``colours`` colours at ``fps``; returns its size in bytes."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("no frames to write")
+    images = [Image.fromarray(f).quantize(colours, method=Image.Quantize.MEDIANCUT) for f in frames]
+    path = Path(path)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0,
+                   optimize=True)
+    return path.stat().st_size
