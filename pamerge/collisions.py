@@ -18,14 +18,14 @@ is the natural reading, as colliding vehicles touch).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from pamerge.sim import ROAD_RAMP, Snapshot
 
 __all__ = ["CAUSES", "MERGE_ZONE", "collision_pairs", "classify_collisions", "episode_collision_causes",
-           "count_causes", "evaluate_with_causes"]
+           "count_causes", "evaluate_with_causes", "classify_rows"]
 
 CAUSES: tuple[str, ...] = ("highway rear-end", "merge", "merge-road queue")
 """The collision causes, in table order."""
@@ -131,3 +131,38 @@ def evaluate_with_causes(specs: Sequence[Any], preset: Any, episodes: int, backe
     return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
                        "policies": [vars(s) for s in specs]},
             "episodes": rows, "summary": summarise(rows), "causes": {k: count_causes(r) for k, r in rows.items()}}
+
+
+def classify_rows(rows: Sequence[dict], preset: Any, backend: str, policy_of: Callable[[dict], Any]) -> list[dict]:
+    """Add ``"causes"`` to episode rows of an existing evaluation by re-running only the episodes with a
+    collision (the others get ``[]``); the rows themselves are left unchanged.
+
+    ``policy_of(row)`` builds the row's policy (e.g. from ``row["source"]``). Episodes are deterministic:
+    a re-run whose collision count differs from the row's raises ``RuntimeError``.
+    """
+    from pamerge.env import MergeEnv
+    from pamerge.evaluate import run_episode
+
+    out, envs = [], {}
+    try:
+        for row in rows:
+            row = dict(row, causes=[])
+            if row["collisions"] > 0:
+                policy = policy_of(row)
+                env = envs.get(policy.controller)
+                if env is None:
+                    for e in envs.values():      # libsumo: one simulation per process
+                        e.close()
+                    envs = {policy.controller: MergeEnv(preset.scenario, preset.reward, backend,
+                                                        controller=policy.controller)}
+                    env = envs[policy.controller]
+                again = run_episode(env, policy, int(row["seed"]))
+                if again["collisions"] != row["collisions"]:
+                    raise RuntimeError(f"seed {row['seed']} of {row.get('source')}: {again['collisions']} collisions "
+                                       f"on re-run, {row['collisions']} in the evaluation; not the same episode")
+                row["causes"] = episode_collision_causes(env)
+            out.append(row)
+    finally:
+        for e in envs.values():
+            e.close()
+    return out

@@ -71,3 +71,30 @@ def test_real_rear_end_is_classified(backend: str, spec: Callable[..., object]) 
         assert episode_collision_causes(env) == ["highway rear-end"]
     finally:
         env.close()
+
+
+def test_classify_rows_reruns_only_collided_episodes_and_checks_them() -> None:
+    from pamerge.collisions import classify_rows
+    from pamerge.config import get_preset
+    from pamerge.evaluate import run_episode
+    from pamerge.policies import make_policy
+
+    preset = get_preset("tiny")
+    calls = []
+
+    def policy_of(row: dict) -> object:
+        calls.append(row["seed"])
+        return make_policy("idm")
+
+    out = classify_rows([{"seed": 1, "collisions": 0, "source": "idm"}], preset, "highway-native", policy_of)
+    assert out == [{"seed": 1, "collisions": 0, "source": "idm", "causes": []}] and calls == []
+    from pamerge.env import MergeEnv
+
+    env = MergeEnv(preset.scenario, preset.reward, "highway-native", controller="idm")
+    try:
+        real = run_episode(env, make_policy("idm"), 5)
+    finally:
+        env.close()
+    wrong = {"seed": 5, "collisions": real["collisions"] + 1, "source": "idm"}
+    with pytest.raises(RuntimeError, match="not the same episode"):
+        classify_rows([wrong], preset, "highway-native", policy_of)
