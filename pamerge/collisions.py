@@ -25,7 +25,7 @@ import numpy as np
 from pamerge.sim import ROAD_RAMP, Snapshot
 
 __all__ = ["CAUSES", "MERGE_ZONE", "collision_pairs", "classify_collisions", "episode_collision_causes",
-           "count_causes", "evaluate_with_causes", "classify_rows"]
+           "count_causes", "evaluate_with_causes", "classify_rows", "transfer_table"]
 
 CAUSES: tuple[str, ...] = ("highway rear-end", "merge", "merge-road queue")
 """The collision causes, in table order."""
@@ -166,3 +166,25 @@ def classify_rows(rows: Sequence[dict], preset: Any, backend: str, policy_of: Ca
         for e in envs.values():
             e.close()
     return out
+
+
+def transfer_table(rows: dict[str, dict[str, list[dict]]]) -> dict[str, Any]:
+    """The transfer block of ``cross_simulator.json`` from ``{backend: {label: episode rows with causes}}``.
+
+    Per backend: the :func:`pamerge.evaluate.summarise` summary (``backend``), the cause counts
+    (``causes_<backend>``) and episodes per label (``episodes_<backend>``); ``seeds``/``n`` name the
+    scenarios, which must be the same in every backend.
+    """
+    from pamerge.evaluate import summarise
+
+    seeds = {b: sorted({int(r["seed"]) for rs in by_label.values() for r in rs}) for b, by_label in rows.items()}
+    first = next(iter(seeds.values()))
+    for b, s in seeds.items():
+        if s != first:
+            raise ValueError(f"backend {b!r} was evaluated on other scenarios than {next(iter(seeds))!r}")
+    block: dict[str, Any] = {"seeds": [first[0], first[-1]], "n": len(first)}
+    for b, by_label in rows.items():
+        block[b] = summarise(by_label)
+        block[f"causes_{b}"] = {k: count_causes(r) for k, r in by_label.items()}
+        block[f"episodes_{b}"] = {k: len(r) for k, r in by_label.items()}
+    return block

@@ -98,3 +98,22 @@ def test_classify_rows_reruns_only_collided_episodes_and_checks_them() -> None:
     wrong = {"seed": 5, "collisions": real["collisions"] + 1, "source": "idm"}
     with pytest.raises(RuntimeError, match="not the same episode"):
         classify_rows([wrong], preset, "highway-native", policy_of)
+
+
+def test_transfer_table_pools_labels_and_checks_scenarios() -> None:
+    from pamerge.collisions import transfer_table
+    from pamerge.evaluate import SUMMARY_METRICS
+
+    def row(seed: int, collisions: int, causes: list[str]) -> dict:
+        return {**dict.fromkeys(SUMMARY_METRICS, 1.0), "seed": seed, "collisions": collisions, "causes": causes,
+                "source": "x"}
+
+    rows = {"sumo": {"a": [row(1, 0, []), row(2, 1, ["merge"])]},
+            "highway-native": {"a": [row(1, 1, ["highway rear-end"]), row(2, 0, [])]}}
+    block = transfer_table(rows)
+    assert block["seeds"] == [1, 2] and block["n"] == 2
+    assert block["sumo"]["a"]["collisions"]["mean"] == 0.5
+    assert block["causes_sumo"]["a"]["merge"] == 1 and block["causes_highway-native"]["a"]["highway rear-end"] == 1
+    rows["sumo"]["a"][0]["seed"] = 3
+    with pytest.raises(ValueError, match="other scenarios"):
+        transfer_table(rows)
