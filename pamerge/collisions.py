@@ -18,6 +18,7 @@ is the natural reading, as colliding vehicles touch).
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -25,7 +26,7 @@ import numpy as np
 from pamerge.sim import ROAD_RAMP, Snapshot
 
 __all__ = ["CAUSES", "MERGE_ZONE", "collision_pairs", "classify_collisions", "episode_collision_causes",
-           "count_causes", "evaluate_with_causes", "classify_rows", "transfer_table"]
+           "count_causes", "evaluate_with_causes", "classify_rows", "transfer_table", "merge_headways"]
 
 CAUSES: tuple[str, ...] = ("highway rear-end", "merge", "merge-road queue")
 """The collision causes, in table order."""
@@ -188,3 +189,32 @@ def transfer_table(rows: dict[str, dict[str, list[dict]]]) -> dict[str, Any]:
         block[f"causes_{b}"] = {k: count_causes(r) for k, r in by_label.items()}
         block[f"episodes_{b}"] = {k: len(r) for k, r in by_label.items()}
     return block
+
+
+def merge_headways(snaps: Sequence[Snapshot], from_ramp: np.ndarray, merge_position: float) -> list[dict[str, float]]:
+    """How close merging vehicles cut in: for every merge-road vehicle that crossed the merge point in
+    ``snaps`` (consecutive snapshots of one episode), the time gaps at the merge point, s.
+
+    A vehicle's crossing time is interpolated between the two steps around ``s = merge_position``. Each
+    record: ``slot``, ``time`` (crossing), ``ahead`` (time since the previous vehicle of either stream on
+    lane 0 crossed, inf if none) and ``behind`` (until the next one crossed, inf if none within ``snaps``).
+    """
+    from_ramp = np.asarray(from_ramp, dtype=bool)
+    crossing: dict[int, float] = {}
+    for prev, snap in zip(snaps[:-1], snaps[1:]):
+        both = prev.present & snap.present & (snap.lane == 0)
+        hit = both & (prev.s < merge_position) & (snap.s >= merge_position)
+        for i in np.flatnonzero(hit):
+            if int(i) not in crossing:
+                f = (merge_position - prev.s[i]) / max(snap.s[i] - prev.s[i], 1e-9)     # fraction of the step
+                crossing[int(i)] = float(prev.time + f * (snap.time - prev.time))
+    order = sorted(crossing, key=crossing.get)
+    out = []
+    for k, i in enumerate(order):
+        if not from_ramp[i]:
+            continue
+        t = crossing[i]
+        ahead = t - crossing[order[k - 1]] if k > 0 else math.inf
+        behind = crossing[order[k + 1]] - t if k + 1 < len(order) else math.inf
+        out.append({"slot": i, "time": t, "ahead": ahead, "behind": behind})
+    return out

@@ -117,3 +117,16 @@ def test_transfer_table_pools_labels_and_checks_scenarios() -> None:
     rows["sumo"]["a"][0]["seed"] = 3
     with pytest.raises(ValueError, match="other scenarios"):
         transfer_table(rows)
+
+
+def test_merge_headways_from_crossing_times(make_snapshot: Callable[..., Snapshot]) -> None:
+    from pamerge.collisions import merge_headways
+
+    # slot 0 on lane 0 crosses s = 200 at t = 0.5 s, ramp slot 1 at t = 1.25 s, lane-1 slot 2 never counts
+    snaps = [make_snapshot(3, time=0.0, s=[195.0, 190.0, 199.0], lane=[0, 0, 1]),
+             make_snapshot(3, time=1.0, s=[205.0, 198.0, 210.0], lane=[0, 0, 1]),
+             make_snapshot(3, time=2.0, s=[215.0, 206.0, 220.0], lane=[0, 0, 1])]
+    out = merge_headways(snaps, np.array([False, True, False]), MERGE)
+    assert len(out) == 1 and out[0]["slot"] == 1
+    assert out[0]["time"] == pytest.approx(1.25) and out[0]["ahead"] == pytest.approx(0.75)
+    assert out[0]["behind"] == float("inf")
