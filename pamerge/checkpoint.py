@@ -11,15 +11,20 @@ Two kinds share one format (a dict of tensors and plain values):
 
 from __future__ import annotations
 
+import io
+import math
 import os
+import pickletools
 import tempfile
+import warnings
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
 
-__all__ = ["FORMAT", "ALGOS", "CheckpointError", "atomic_write", "save_checkpoint", "load_checkpoint"]
+__all__ = ["FORMAT", "ALGOS", "CheckpointError", "atomic_write", "save_checkpoint", "load_checkpoint",
+           "check_writable_dir", "check_writable_file"]
 
 FORMAT = "pamerge-qmix"
 VERSION = 1
@@ -54,6 +59,47 @@ def atomic_write(path: Path | str, write: Callable[[Path], None]) -> None:
             os.unlink(tmp)
 
 
+def _unwritable(path: Path, err: OSError) -> str:
+    """Why ``path`` cannot be written, in words: the first existing ancestor that is a file, or the OS reason."""
+    blocker = next((p for p in (path, *path.parents) if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        return f"{blocker} is a file, not a folder"
+    return err.strerror or str(err)
+
+
+def _probe(folder: Path, name: str, shown: Path) -> None:
+    """Create ``folder`` (and its parents) and a file in it, or raise ``ValueError`` about ``shown``."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".pamerge-", suffix=".probe", dir=folder)
+    except OSError as err:
+        raise ValueError(f"{name} = {str(shown)!r}: cannot write there ({_unwritable(folder, err)})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_writable_dir(path: Path | str, name: str = "out") -> Path:
+    """Make sure files can be written in folder ``path`` (creating it and its parents) before any work
+    is done; ``ValueError`` naming ``name``, the path and the reason otherwise."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} = {str(path)!r} is a file; give a folder")
+    _probe(path, name, path)
+    return path
+
+
+def check_writable_file(path: Path | str, name: str = "out", suffix: str | None = None) -> Path:
+    """Make sure file ``path`` can be written (its folder is created) before any work is done; ``ValueError``
+    naming ``name`` otherwise: a directory, an unwritable folder, or a name not ending in ``suffix``."""
+    path = Path(path)
+    if suffix is not None and path.suffix != suffix:
+        raise ValueError(f"{name} = {str(path)!r} is invalid: the file name must end in {suffix}")
+    if path.is_dir():
+        raise ValueError(f"{name} = {str(path)!r} is a directory; give a file name")
+    _probe(path.parent, name, path)
+    return path
+
+
 def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
     """Atomically save ``payload`` (tensors, state dicts, str/int/float/bool/lists/dicts) with the format tag."""
     data = {"format": FORMAT, "version": VERSION, **payload}
@@ -63,19 +109,23 @@ def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
 def load_checkpoint(path: Path | str) -> dict[str, Any]:
     """Load and check a checkpoint; any problem raises :class:`CheckpointError` with a clear message."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory; give a policy.pt or checkpoint.pt file in it")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except (zipfile.BadZipFile, RuntimeError, EOFError, OSError, ValueError, KeyError, AttributeError) as err:
+        with warnings.catch_warnings():  # a foreign pickle's protocol warning would precede the one-line error
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - pickle.UnpicklingError, BadZipFile, RuntimeError, EOFError, ...
+        foreign = _code_references(path)
+        if foreign or "unsupported global" in str(err).lower():  # the weights-only unpickler met a foreign object
+            what = f" ({', '.join(foreign[:3])})" if foreign else ""
+            raise CheckpointError(f"checkpoint {path} holds references to code{what}, which a pamerge checkpoint "
+                                  f"never contains; refusing to load it") from None
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
         raise CheckpointError(f"checkpoint {path} is truncated or corrupted and cannot be read "
-                              f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
-    except Exception as err:  # pickle.UnpicklingError and friends
-        if "unsupported global" in str(err).lower():  # the weights-only unpickler met a foreign object
-            raise CheckpointError(f"checkpoint {path} holds data a pamerge checkpoint never contains "
-                                  f"(references to code); refusing to load it") from None
-        raise CheckpointError(f"checkpoint {path} is truncated or corrupted and cannot be read "
-                              f"({type(err).__name__})") from None
+                              f"({type(err).__name__}{': ' + first[:120] if first else ''})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a pamerge checkpoint (format tag missing)")
     if data.get("version") != VERSION:
@@ -85,4 +135,59 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
             raise CheckpointError(f"checkpoint {path} lacks {key!r}; it is incomplete")
     if data["algo"] not in ALGOS:
         raise CheckpointError(f"checkpoint {path} has algo {data['algo']!r}; known: {list(ALGOS)}")
+    for part in ("agent", "mixer"):
+        bad = _non_finite(data[part])
+        if bad:
+            raise CheckpointError(f"checkpoint {path} has non-finite weights (NaN or inf) in {part}.{bad}; "
+                                  f"it cannot drive a policy (was training diverging?)")
     return data
+
+
+def _non_finite(state: Any) -> str | None:
+    """The name of the first tensor in ``state`` (a state dict) holding NaN or inf, else None."""
+    if not isinstance(state, dict):
+        return None
+    for key, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            return str(key)
+        if isinstance(value, float) and not math.isfinite(value):
+            return str(key)
+    return None
+
+
+_SAFE_MODULES = ("torch", "collections", "_codecs")
+"""Modules a ``torch.save`` of tensors and state dicts refers to; any other reference is code."""
+
+
+def _code_references(path: Path) -> list[str]:
+    """Globals (``module.name``) outside torch that the pickles in ``path`` refer to, read with
+    :mod:`pickletools` (nothing is executed). Used to explain a refused file; [] if none or unreadable."""
+    try:
+        raw = path.read_bytes()
+        if zipfile.is_zipfile(io.BytesIO(raw)):
+            with zipfile.ZipFile(io.BytesIO(raw)) as z:
+                raw = b"".join(z.read(n) for n in z.namelist() if n.endswith(".pkl"))
+    except (OSError, zipfile.BadZipFile, ValueError, RuntimeError, EOFError):
+        return []
+    found = []
+    for name in _pickle_globals(raw):
+        if name.split(".")[0] not in _SAFE_MODULES and name not in found:
+            found.append(name)
+    return found
+
+
+def _pickle_globals(raw: bytes) -> Iterator[str]:
+    """``module.name`` of every GLOBAL / STACK_GLOBAL in the (possibly several, concatenated) pickles in ``raw``."""
+    stream = io.BytesIO(raw)
+    while stream.tell() < len(raw):
+        strings: list[str] = []
+        try:
+            for op, arg, _ in pickletools.genops(stream):
+                if op.name == "GLOBAL":
+                    yield str(arg).replace(" ", ".")
+                elif op.name == "STACK_GLOBAL" and len(strings) >= 2:
+                    yield f"{strings[-2]}.{strings[-1]}"
+                elif isinstance(arg, str):
+                    strings.append(arg)
+        except Exception:  # noqa: BLE001 - not (or no longer) a pickle: stop scanning
+            return

@@ -1,7 +1,9 @@
 """The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
 
 Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
-one function each module offers for it; bad values end with a one-line error, not a traceback.
+one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
+ends with one line ``pamerge: error: ...`` and exit status 2, not a traceback (``--debug`` shows it);
+outputs are checked before any simulation runs.
 """
 
 from __future__ import annotations
@@ -10,12 +12,13 @@ import argparse
 import runpy
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
 from pamerge.config import BACKENDS, PRESETS, get_preset
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "error_line"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
               "training": "training_throughput.py",
@@ -26,6 +29,7 @@ BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used for ``--help`` in the README)."""
     p = argparse.ArgumentParser(prog="pamerge", description="Partial-attention QMIX for safe highway merging.")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train PA-QMIX or VQMIX")
@@ -85,10 +89,11 @@ def _train(a: argparse.Namespace) -> None:
 
 def _evaluate(a: argparse.Namespace) -> None:
     from pamerge.evaluate import PolicySpec, evaluate, write_json
-    from pamerge.checkpoint import load_checkpoint
+    from pamerge.checkpoint import check_writable_file, load_checkpoint
     from pamerge.config import Preset
     from pamerge.plots import summary_table
 
+    check_writable_file(a.out, "--out")   # before any episode runs
     specs = []
     preset = get_preset(a.preset) if a.preset else None
     for arg in a.checkpoint:
@@ -119,7 +124,9 @@ def _demo(a: argparse.Namespace) -> None:
     from pamerge.plots import evaluation_comparison, summary_table, training_curves
     from pamerge.train import train
 
-    preset, out = get_preset(a.preset), a.out
+    from pamerge.checkpoint import check_writable_dir
+
+    preset, out = get_preset(a.preset), check_writable_dir(a.out, "--out")
     t0 = time.perf_counter()
     runs = {}
     for algo in ("pa-qmix", "vqmix"):
@@ -150,6 +157,15 @@ def _bench(a: argparse.Namespace) -> None:
     runpy.run_path(str(path), run_name="__main__")
 
 
+def error_line(err: BaseException) -> str:
+    """One line saying what went wrong: an OSError names its file and reason, others their message."""
+    if isinstance(err, OSError) and err.strerror:
+        where = " -> ".join(str(f) for f in (err.filename, err.filename2) if f is not None)
+        return f"{where}: {err.strerror}" if where else err.strerror
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``pamerge`` console script; returns the exit status."""
     from pamerge.checkpoint import CheckpointError
@@ -160,10 +176,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         handlers[a.command](a)
     except TrainingDiverged as err:
+        if a.debug:
+            raise
         print(f"pamerge: training stopped: {err}", file=sys.stderr)
         return 1
-    except (ValueError, CheckpointError, FileExistsError, FileNotFoundError, PermissionError, RuntimeError) as err:
-        print(f"pamerge: error: {err}", file=sys.stderr)
+    except (ValueError, CheckpointError, OSError, zipfile.BadZipFile, RuntimeError) as err:
+        if a.debug:
+            raise
+        print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("pamerge: interrupted; a training run can continue with --resume", file=sys.stderr)

@@ -20,6 +20,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "ACCELERATIONS",
     "BACKENDS",
@@ -30,6 +32,8 @@ __all__ = [
     "Preset",
     "PRESETS",
     "get_preset",
+    "check_seed",
+    "SEED_LIMIT",
 ]
 
 #: The paper's action set (Table I): accelerations in m/s^2, one per ``Discrete(9)`` action.
@@ -37,6 +41,16 @@ ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 
 
 #: Simulators that can run the merge.
 BACKENDS: tuple[str, ...] = ("sumo", "highway")
+
+#: Seeds are integers in ``[0, SEED_LIMIT)`` (SUMO's ``--seed`` is a C int).
+SEED_LIMIT = 2**31
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """``seed`` as an int if it is an integer in ``[0, 2**31)``, else ``ValueError`` naming ``name``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"{name} = {seed!r} is invalid: must be an integer in [0, 2**31)")
+    return int(seed)
 
 
 def _fail(owner: object, name: str, value: Any, allowed: str) -> None:
@@ -146,8 +160,9 @@ class ScenarioConfig:
                   f"must lie inside the highway, in (0, {self.highway_length})")
         if not 0.0 < self.ramp_angle < 90.0:
             _fail(self, "ramp_angle", self.ramp_angle, "must be in (0, 90) degrees")
-        if not (isinstance(self.accelerations, tuple) and len(self.accelerations) >= 1):
-            _fail(self, "accelerations", self.accelerations, "must be a non-empty tuple of m/s^2")
+        if not (isinstance(self.accelerations, tuple) and len(self.accelerations) >= 1) or not all(
+                isinstance(a, (int, float)) and not isinstance(a, bool) for a in self.accelerations):
+            _fail(self, "accelerations", self.accelerations, "must be a non-empty tuple of numbers (m/s^2)")
         if max(self.v0_highway[1], self.v0_ramp[1], self.v_desired) > self.v_max:
             _fail(self, "v_max", self.v_max, "must be >= every initial speed and v_desired")
         if self.ramp_length * math.cos(math.radians(self.ramp_angle)) >= self.merge_position:

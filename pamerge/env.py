@@ -8,8 +8,16 @@ departure) the env advances the simulation by itself, so ``agents`` is empty onl
 
 Each agent's action is an index into ``ScenarioConfig.accelerations`` (``Discrete(9)``), applied exactly
 for one step (clipped only so the speed stays in ``[0, v_max]``). An agent missing from the actions dict
-keeps its speed (0 m/s^2). Each agent receives the team reward r(t); ``infos[agent]`` holds its
-``front`` and ``opposite`` vehicles (agent names or None), its ``slot`` and the reward ``terms``.
+keeps its speed (0 m/s^2). Each agent receives the team reward r(t). ``infos[agent]`` holds numbers only
+(so array-level clients such as TorchRL can stack them): its ``slot``, the slots of its ``front`` and
+``opposite`` vehicles (-1 for none; :meth:`MergeEnv.agent_name` turns a slot into a name), ``alive``
+(still in ``agents`` after this step) and the 8 weighted reward terms as ``r_<term>`` (:func:`info_terms`).
+``step()`` after the episode has ended raises ``RuntimeError``: call ``reset()``.
+
+``pad_absent=True`` is for fixed-agent clients (TorchRL's ``PettingZooWrapper``, BenchMARL): every
+dict then holds every possible agent from ``reset`` on; an absent agent (not departed yet, or gone) has
+a zero observation, ``alive = False``, the team reward, and is done once it has left (or when the
+episode ends). ``agents`` still lists only the vehicles in the network.
 
 :meth:`episode_metrics` covers the transitions made by :meth:`step` (from the state ``reset`` returns
 on), so its ``reward`` is the return the agents received.
@@ -18,7 +26,8 @@ on), so its ``reward`` is the return the agents received.
 hand-built ones (tests, lessons); without it the seed's Table II draw is used.
 
 For learning code: :meth:`state` is the mixer's global state, :attr:`obs_array` the ``(N, obs_dim)``
-information states and :attr:`alive` the ``(N,)`` mask of slots in the network.
+information states, :attr:`alive` the ``(N,)`` mask of slots in the network and :attr:`state_space` the
+``Box`` of :meth:`state`.
 
 ``controller="idm"`` runs the IDM baseline: the simulator drives every vehicle, actions must be empty,
 and every quantity (reward terms, metrics) is measured exactly as for a learned policy.
@@ -28,22 +37,45 @@ from __future__ import annotations
 
 import functools
 import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from pamerge.config import BACKENDS, RewardWeights, ScenarioConfig
+from pamerge.config import BACKENDS, RewardWeights, ScenarioConfig, check_seed
 from pamerge.metrics import EpisodeMetrics
 from pamerge.observation import NONE, KinematicHistory, information_states, neighbours
 from pamerge.reward import TERMS, reward_terms, total_reward
 from pamerge.scenario import VehicleSpec, agent_name, sample_vehicles
 from pamerge.sim import Simulator, Snapshot
 
-__all__ = ["MergeEnv", "CONTROLLERS"]
+__all__ = ["MergeEnv", "CONTROLLERS", "info_terms"]
 
 CONTROLLERS = ("rl", "idm")
+
+
+def info_terms(info: Mapping[str, Any]) -> dict[str, float]:
+    """The named reward terms ``{term: value}`` (order of :data:`pamerge.reward.TERMS`) of one agent's info."""
+    return {t: float(info[f"r_{t}"]) for t in TERMS}
+
+
+def _is_action(act: Any, n: int) -> bool:
+    """Whether ``act`` is an integer action index in ``[0, n)``: a Python or numpy integer, or a 0-d
+    integer array. Floats and bools are refused, also inside a 0-d array (``np.array(4.7)`` is not 4)."""
+    if isinstance(act, np.ndarray):
+        if act.shape != ():
+            return False
+        act = act[()]  # the numpy scalar, whose type tells int from float and bool
+    if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)):
+        return False
+    return 0 <= act < n
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, connection: str = "libsumo") -> Simulator:
@@ -68,7 +100,8 @@ class MergeEnv(ParallelEnv):
 
     def __init__(self, scenario: ScenarioConfig | None = None, reward: RewardWeights | None = None,
                  backend: str = "sumo", *, controller: str = "rl", gui: bool = False,
-                 connection: str = "libsumo", seed: int = 0) -> None:
+                 connection: str = "libsumo", seed: int = 0, pad_absent: bool = False) -> None:
+        self._check_init(scenario, reward, seed, pad_absent)
         if backend not in BACKENDS:
             raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
         if controller not in CONTROLLERS:
@@ -81,6 +114,9 @@ class MergeEnv(ParallelEnv):
         self.possible_agents = [agent_name(i) for i in range(cfg.n_vehicles)]
         self._slot = {a: i for i, a in enumerate(self.possible_agents)}
         self._obs_space = spaces.Box(-np.inf, np.inf, shape=(cfg.obs_dim,), dtype=np.float32)
+        self.state_space = spaces.Box(-np.inf, np.inf, shape=(cfg.state_dim,), dtype=np.float32)
+        """The ``Box((N * obs_dim,))`` float32 space of :meth:`state` (PettingZoo's ``state_test``)."""
+        self.pad_absent = pad_absent
         self._act_space = spaces.Discrete(cfg.n_actions)
         self._acc = np.asarray(cfg.accelerations, dtype=float)
         self._keep_speed = int(np.argmin(np.abs(self._acc)))
@@ -120,21 +156,10 @@ class MergeEnv(ParallelEnv):
         ``options={"vehicles": [VehicleSpec, ...]}`` replaces the sampled vehicles by hand-built ones
         (one per slot ``0..N-1``), for tests and lessons that need known positions and speeds.
         """
-        if seed is None:
-            seed = int(self._seeds.integers(0, 2**31 - 1))
-        elif not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**31:
-            raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
-        options = dict(options or {})
-        unknown = sorted(set(options) - {"vehicles"})
-        if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
-            warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
-                          stacklevel=2)
-        self.episode_seed = int(seed)
+        seed, vehicles = self._reset_args(seed, options)  # every check first: a bad reset changes nothing
+        self.episode_seed = seed
         cfg = self.scenario
-        if options.get("vehicles") is not None:
-            self.vehicles = self._check_vehicles(options["vehicles"])
-        else:
-            self.vehicles = sample_vehicles(cfg, np.random.default_rng(self.episode_seed))
+        self.vehicles = vehicles if vehicles is not None else sample_vehicles(cfg, np.random.default_rng(seed))
         self.snapshot = self.sim.start(self.vehicles, self.episode_seed, controlled=self.controller == "rl")
         self.history.reset()
         self.t = 0
@@ -150,12 +175,16 @@ class MergeEnv(ParallelEnv):
         self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
         self._observe()
         self.agents = self._alive_names()
-        return self._obs_dict(self.agents), self._info_dict(self.agents, self._zero_terms())
+        self._warn_if_over_at_reset()
+        keys = list(self.possible_agents) if self.pad_absent else self.agents
+        return self._obs_dict(keys), self._info_dict(keys, self._zero_terms())
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Apply one action per agent for one step; see the module docstring for the rules."""
         if self.episode_seed is None:
             raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("episode over: call reset()")
         accel = self._accelerations(actions)
         before = list(self.agents)
         self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
@@ -178,6 +207,8 @@ class MergeEnv(ParallelEnv):
         for a in keys:
             if terminated[a] or truncated[a]:
                 self._finished[self._slot[a]] = True
+        if self.pad_absent:
+            return self._padded_step(keys, r, terminated, truncated, terms, collided)
         return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, terms))
 
     def actions_from_slots(self, per_slot: np.ndarray) -> dict[str, int]:
@@ -188,12 +219,26 @@ class MergeEnv(ParallelEnv):
         """The fixed slot (index in ``0..N-1``) of ``agent``."""
         return self._slot[agent]
 
+    def agent_name(self, slot: int) -> str | None:
+        """The agent in ``slot`` (as the ints in ``infos``: ``front``, ``opposite``); None for -1 (no vehicle)."""
+        if isinstance(slot, (bool, np.bool_)) or not isinstance(slot, (int, np.integer)) or \
+                not -1 <= slot < len(self.possible_agents):
+            raise ValueError(f"slot = {slot!r} is invalid: must be an integer in [-1, {len(self.possible_agents)})")
+        return None if slot == NONE else self.possible_agents[slot]
+
+    def neighbour_names(self, agent: str) -> tuple[str | None, str | None]:
+        """``(front, opposite)`` of ``agent`` now, as agent names (None where there is none)."""
+        if agent not in self._slot:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+        i = self._slot[agent]
+        return self.agent_name(int(self.front[i])), self.agent_name(int(self.opposite[i]))
+
     def state(self) -> np.ndarray:
         """The mixer's global state: all N slots' information states, concatenated (zeros when absent)."""
         return self.obs_array.reshape(-1).copy()
 
     def close(self) -> None:
-        """Stop the simulator."""
+        """Stop the simulator and remove its temporary files."""
         self.sim.close()
 
     def episode_metrics(self) -> dict[str, float]:
@@ -201,12 +246,49 @@ class MergeEnv(ParallelEnv):
         return self.metrics.as_dict()
 
     # -- internals ---------------------------------------------------------------------------------
+    @staticmethod
+    def _check_init(scenario: Any, reward: Any, seed: Any, pad_absent: Any) -> None:
+        """Clear errors for arguments of the wrong kind (a Preset where a ScenarioConfig belongs, ...)."""
+        for name, value, kind in (("scenario", scenario, ScenarioConfig), ("reward", reward, RewardWeights)):
+            if value is not None and not isinstance(value, kind):
+                hint = (f"; a Preset holds both: MergeEnv(preset.scenario, preset.reward) or "
+                        f"pamerge.make_env(backend, preset_name)") if hasattr(value, "scenario") else ""
+                raise ValueError(f"{name} = {type(value).__name__} is invalid: must be a "
+                                 f"pamerge.config.{kind.__name__} or None{hint}")
+        check_seed(seed, "seed")
+        if not isinstance(pad_absent, bool):
+            raise ValueError(f"pad_absent = {pad_absent!r} is invalid: must be True or False")
+
+    def _reset_args(self, seed: Any, options: Any) -> tuple[int, list[VehicleSpec] | None]:
+        """Check ``reset``'s arguments without changing any state; the episode seed and hand-built vehicles."""
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(f"options = {_short(options)} is invalid: must be None or a dict, "
+                             f"e.g. {{'vehicles': [VehicleSpec, ...]}}")
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"vehicles"}, key=str)
+        if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
+            warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
+                          stacklevel=3)
+        vehicles = self._check_vehicles(options["vehicles"]) if options.get("vehicles") is not None else None
+        if seed is None:  # drawn last, so that a refused reset does not advance the seed sequence
+            return int(self._seeds.integers(0, 2**31 - 1)), vehicles
+        return check_seed(seed, "seed"), vehicles
+
+    def _warn_if_over_at_reset(self) -> None:
+        if not self.agents:
+            first = min((v.depart for v in self.vehicles), default=float("nan"))
+            warnings.warn(f"the episode is over at reset(): no vehicle entered the network within max_steps = "
+                          f"{self.scenario.max_steps} steps ({self.scenario.max_steps * self.scenario.step_length:g} s; "
+                          f"first departure at {first:g} s); step() will raise. Raise ScenarioConfig.max_steps",
+                          RuntimeWarning, stacklevel=3)
+
     def _check_vehicles(self, vehicles: Any) -> list[VehicleSpec]:
         """Hand-built vehicles for ``reset(options={"vehicles": ...})``: one valid spec per slot."""
         cfg = self.scenario
-        specs = sorted(vehicles, key=lambda v: getattr(v, "slot", -1))
-        if not all(isinstance(v, VehicleSpec) for v in specs):
-            raise ValueError("options['vehicles'] must be a list of pamerge.scenario.VehicleSpec")
+        if not isinstance(vehicles, (list, tuple)) or not all(isinstance(v, VehicleSpec) for v in vehicles):
+            raise ValueError(f"options['vehicles'] = {_short(vehicles)} is invalid: must be a list of "
+                             f"pamerge.scenario.VehicleSpec")
+        specs = sorted(vehicles, key=lambda v: v.slot)
         if [v.slot for v in specs] != list(range(cfg.n_vehicles)):
             raise ValueError(f"options['vehicles'] must hold one VehicleSpec per slot 0..{cfg.n_vehicles - 1} "
                              f"(ScenarioConfig.n_vehicles), got slots {[v.slot for v in specs]}")
@@ -220,6 +302,9 @@ class MergeEnv(ParallelEnv):
         return specs
 
     def _accelerations(self, actions: dict[str, Any]) -> dict[int, float]:
+        if not isinstance(actions, Mapping):
+            raise ValueError(f"actions = {_short(actions)} is invalid: step() takes a dict {{agent: action index}} "
+                             f"for the agents in env.agents, e.g. {{{self.possible_agents[0]!r}: {self._keep_speed}}}")
         if self.controller == "idm":
             if actions:
                 raise ValueError("controller='idm' drives every vehicle itself: pass an empty actions dict")
@@ -230,9 +315,8 @@ class MergeEnv(ParallelEnv):
                 raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
             if type(act) is int and 0 <= act < n:  # the common case, checked first because it is cheap
                 continue
-            if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
-                if not (isinstance(act, np.ndarray) and act.shape == () and 0 <= int(act) < n):
-                    raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
+            if not _is_action(act, n):
+                raise ValueError(f"action {_short(act)} for {agent} is invalid: must be an integer in [0, {n})")
         agents = self.agents
         if not agents:
             return {}
@@ -282,11 +366,33 @@ class MergeEnv(ParallelEnv):
         return dict.fromkeys(TERMS, 0.0)
 
     def _info_dict(self, keys: list[str], terms: dict[str, float]) -> dict[str, dict]:
-        name = self.possible_agents
+        """Numbers only: slots (-1 for none), the alive flag and the terms, one flat dict per agent."""
+        named = {f"r_{t}": float(terms[t]) for t in TERMS}
+        alive = set(self.agents)
         out = {}
         for a in keys:
             i = self._slot[a]
-            f, o = int(self.front[i]), int(self.opposite[i])
-            out[a] = {"slot": i, "front": name[f] if f != NONE else None,
-                      "opposite": name[o] if o != NONE else None, "terms": dict(terms)}
+            present = bool(self.snapshot.present[i])  # an absent slot's neighbour arrays mean nothing
+            out[a] = {"slot": i, "front": int(self.front[i]) if present else NONE,
+                      "opposite": int(self.opposite[i]) if present else NONE, "alive": a in alive, **named}
         return out
+
+    def _padded_step(self, keys: list[str], r: float, terminated: dict[str, bool], truncated: dict[str, bool],
+                     terms: dict[str, float], collided: bool) -> tuple[dict, dict, dict, dict, dict]:
+        """``step``'s dicts for every possible agent (``pad_absent=True``); see the module docstring."""
+        over = not self.agents
+        term, trunc = dict(terminated), dict(truncated)
+        for a in self.possible_agents:
+            if a in term:
+                continue
+            gone = bool(self._finished[self._slot[a]])  # left before this step: every such exit is an arrival
+            term[a] = gone or (over and collided)
+            trunc[a] = not gone and over and not collided   # never departed before the time limit
+            if term[a] or trunc[a]:
+                self._finished[self._slot[a]] = True
+        order = list(self.possible_agents)
+        obs = self._obs_dict(keys)
+        zero = np.zeros(self.scenario.obs_dim, dtype=np.float32)
+        obs = {a: obs[a] if a in obs else zero.copy() for a in order}
+        return (obs, dict.fromkeys(order, r), {a: term[a] for a in order}, {a: trunc[a] for a in order},
+                self._info_dict(order, terms))

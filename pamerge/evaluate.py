@@ -139,13 +139,15 @@ def summarise(episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, 
 def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, backend: str = "sumo",
              workers: int = 1, progress: bool = True) -> dict[str, Any]:
     """Evaluate ``specs`` on ``episodes`` held-out seeds; returns ``{"config", "episodes", "summary"}``."""
-    if episodes < 1:
-        raise ValueError(f"episodes = {episodes} is invalid: must be >= 1")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes = {episodes!r} is invalid: must be an integer >= 1")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers = {workers!r} is invalid: must be an integer >= 1 (subprocesses)")
     for spec in specs:            # fail early, in this process, on a bad name or checkpoint
         spec.build()
     seeds = eval_seeds(episodes)
     jobs = [(list(specs), preset.to_dict(), backend, seeds[k::workers], progress and k == 0)
-            for k in range(max(1, workers))]
+            for k in range(workers)]
     jobs = [j for j in jobs if j[3]]
     if len(jobs) == 1:
         parts = [_run_specs(jobs[0])]

@@ -61,7 +61,7 @@ import rerun.blueprint as rrb
 
 from pamerge.checkpoint import atomic_write, load_checkpoint
 from pamerge.config import Preset, ScenarioConfig, get_preset
-from pamerge.env import MergeEnv
+from pamerge.env import MergeEnv, info_terms
 from pamerge.observation import NONE
 from pamerge.policies import Policy, QMIXPolicy, load_policy, make_policy
 from pamerge.reward import TERMS
@@ -247,7 +247,7 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
             for enc in ENCODERS:
                 rows[f"{enc}_att"].append(att[enc].numpy())  # (N, H, T, T), a fresh tensor per call
         _, _, _, _, infos = env.step(actions)
-        terms = next(iter(infos.values()))["terms"]
+        terms = info_terms(next(iter(infos.values())))
         rows["terms"].append(np.array([terms[t] for t in TERMS]))
         observe()
     k = len(rows["action"])

@@ -17,6 +17,8 @@ from __future__ import annotations
 import csv
 import json
 import time
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pamerge.checkpoint import ALGOS, CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from pamerge.checkpoint import (ALGOS, CheckpointError, atomic_write, check_writable_dir, load_checkpoint,
+                                save_checkpoint)
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.metrics import METRIC_NAMES
@@ -64,6 +67,17 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
         return [dict(r) for r in csv.DictReader(fh)]
 
 
+def _load_replay(path: Path) -> ReplayBuffer:
+    """The replay memory saved beside a checkpoint; a missing or damaged file is a :class:`CheckpointError`."""
+    try:
+        return ReplayBuffer.load(path)
+    except FileNotFoundError:
+        raise CheckpointError(f"replay file {path} (named by checkpoint.pt) is missing; the run cannot resume") from None
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, KeyError, ValueError) as err:
+        raise CheckpointError(f"replay file {path} is truncated or corrupted ({type(err).__name__}); "
+                              f"the run cannot resume from it") from None
+
+
 def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str = "sumo", resume: bool = False,
           episodes: int | None = None, progress: bool = True) -> Path:
     """Train and return the run folder. ``episodes`` overrides ``preset.train.episodes`` (total, not extra).
@@ -80,6 +94,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     total = episodes if episodes is not None else tc.episodes
     if total < 1:
         raise ValueError(f"episodes = {total} is invalid: must be >= 1")
+    check_writable_dir(out)  # before any simulation: a bad --out fails now, not after the first checkpoint
 
     # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
     torch.manual_seed(seed)
@@ -94,8 +109,11 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         if ck.get("config") != config:
             raise CheckpointError(f"{ckpt_path} was written by a different run configuration; "
                                   f"resume with the same preset, algo, seed and backend")
+        if total < int(ck["episode"]):
+            raise ValueError(f"episodes = {total} is invalid: the run in {out} has already done {ck['episode']} "
+                             f"episodes; --episodes is the total, so give at least {ck['episode']}")
         learner.load_state_dict(ck["learner"])
-        replay = ReplayBuffer.load(out / ck["replay_file"])
+        replay = _load_replay(out / ck["replay_file"])
         rng.bit_generator.state = json.loads(ck["numpy_rng"])
         torch.set_rng_state(ck["torch_rng"])
         start, total_steps = int(ck["episode"]), int(ck["total_steps"])

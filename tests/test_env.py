@@ -1,22 +1,20 @@
 """Tests of pamerge.env.MergeEnv on real SUMO (libsumo, one simulation at a time, and TraCI).
 
-The PettingZoo API test, the agent lifecycle, exact accelerations, a forced crash, the IDM baseline,
+The agent lifecycle, exact accelerations, a forced crash, the IDM baseline,
 determinism across runs and across libsumo/TraCI, and the checks on bad actions.
 """
 
 from __future__ import annotations
 
-import warnings
 from typing import Any, Callable
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
-from pamerge import make_env
 from pamerge.config import PRESETS, ScenarioConfig
-from pamerge.env import MergeEnv
+from pamerge.env import MergeEnv, info_terms
 from pamerge.metrics import METRIC_NAMES
+from pamerge.reward import TERMS
 from pamerge.scenario import VehicleSpec
 
 TINY = PRESETS["tiny"].scenario
@@ -33,22 +31,12 @@ def _run(env: MergeEnv, seed: int, policy_seed: int = 0, options: dict | None = 
         out["obs"].append(env.obs_array.copy())
         out["reward"].append(sorted(rewards.items()))
         out["agents"].append(list(env.agents))
-        out["links"].append(sorted((a, i["front"], i["opposite"]) for a, i in infos.items()))
+        out["links"].append(sorted((a, env.agent_name(i["front"]), env.agent_name(i["opposite"]))
+                                   for a, i in infos.items()))
     return {**out, "obs": np.array(out["obs"]), "t": env.t, "metrics": env.episode_metrics()}
 
 
-# -- API -------------------------------------------------------------------------------------------
-def test_pettingzoo_parallel_api() -> None:
-    env = make_env("sumo", "tiny")
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("error", module="pettingzoo.test")  # e.g. "Live agent was not given ..."
-            warnings.filterwarnings("ignore", message=r"reset options \['options'\]")  # the test's own probe
-            parallel_api_test(env, num_cycles=1000)
-    finally:
-        env.close()
-
-
+# -- API (PettingZoo's own test suites: tests/test_pettingzoo_api.py) ------------------------------
 def test_spaces_and_state() -> None:
     env = MergeEnv(TINY)
     try:
@@ -59,7 +47,8 @@ def test_spaces_and_state() -> None:
         assert env.t > 0  # fast-forwarded to the first departure
         for a in env.agents:
             assert obs[a].shape == (84,) and obs[a].dtype == np.float32
-            assert set(infos[a]) == {"slot", "front", "opposite", "terms"}
+            assert set(infos[a]) == {"slot", "front", "opposite", "alive", *(f"r_{t}" for t in TERMS)}
+            assert all(isinstance(v, (int, float)) for v in infos[a].values())  # numbers only
         state = env.state()
         assert state.shape == (4 * 84,)
         for i, a in enumerate(env.possible_agents):
@@ -121,7 +110,7 @@ def test_agents_appear_at_departure_and_leave_on_arrival(spec: Callable[..., Veh
                 if term[a]:
                     arrivals[a] = env.t
                     assert a not in env.agents and not trunc[a]
-                    assert infos[a]["terms"]["goal"] == 1.0
+                    assert infos[a]["r_goal"] == 1.0
         assert env.snapshot.time == pytest.approx(env.t * 0.1)
         # 400 m at 20 m/s from t = 0, and at 15 m/s from t = 3 s (insertion a step or two late is fine).
         assert arrivals["veh00"] == pytest.approx(200, abs=3) and arrivals["veh01"] == pytest.approx(30 + 267, abs=3)
@@ -142,7 +131,7 @@ def test_arrival_followed_by_an_empty_network(spec: Callable[..., VehicleSpec]) 
             t0 = env.t
             _, _, term, trunc, infos = env.step({a: KEEP for a in env.agents})
             if env.t - t0 > 1:
-                gap = (env.t - t0, term, list(env.agents), infos["veh00"]["terms"]["goal"])
+                gap = (env.t - t0, term, list(env.agents), infos["veh00"]["r_goal"])
         assert gap is not None
         steps, term, agents, goal = gap
         assert steps > 90 and term == {"veh00": True, "veh01": False} and agents == ["veh01"] and goal == 1.0
@@ -202,8 +191,8 @@ def test_forced_rear_end_collision_ends_the_episode(spec: Callable[..., VehicleS
         assert env.agents == [] and set(term) == {"veh00", "veh01"}
         assert all(term.values()) and not any(trunc.values())
         for a in term:
-            assert infos[a]["terms"]["collision"] == -40.0 * n
-            assert rewards[a] == pytest.approx(sum(infos[a]["terms"].values()))
+            assert infos[a]["r_collision"] == -40.0 * n
+            assert rewards[a] == pytest.approx(sum(info_terms(infos[a]).values()))
         assert env.episode_metrics()["collisions"] == 1 and env.episode_metrics()["r_collision"] == -40.0
         assert env.t < 300
     finally:
@@ -218,7 +207,7 @@ def test_collision_inside_the_merge_junction_is_detected(spec: Callable[..., Veh
         while env.agents:
             _, _, term, _, infos = env.step({a: KEEP for a in env.agents})
         assert env.snapshot.n_collisions == 1 and all(term.values())
-        assert infos["veh00"]["terms"]["collision"] == -40.0
+        assert infos["veh00"]["r_collision"] == -40.0
         assert (env.snapshot.s < env.scenario.merge_position).all()  # inside the junction, before the merge point
         assert env.t < 120
     finally:

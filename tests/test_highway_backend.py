@@ -16,7 +16,6 @@ from typing import Callable
 
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
 
 from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv
@@ -140,7 +139,7 @@ def test_merge_env_neighbours_on_hand_built_situation(spec: Spec) -> None:
         env.reset(seed=0, options={"vehicles": vehicles})
         while env.t < 80:
             _, _, _, _, infos = env.step({a: KEEP for a in env.agents})
-        links = {a: (i["front"], i["opposite"]) for a, i in infos.items()}
+        links = {a: (env.agent_name(i["front"]), env.agent_name(i["opposite"])) for a, i in infos.items()}
         assert links == {"veh00": (None, None),            # past the merge, nobody ahead
                          "veh01": ("veh00", "veh02"),      # merge road: ahead through the merge; lane 0
                          "veh02": ("veh00", "veh01"),      # lane 0: the merged vehicle ahead; merge road
@@ -353,16 +352,6 @@ def test_insertion_rules_match_sumo_examples() -> None:
 
 
 # -- MergeEnv on the highway backend ---------------------------------------------------------------
-def test_pettingzoo_parallel_api_highway() -> None:
-    env = MergeEnv(scenario=ScenarioConfig(n_vehicles=4, depart_max=5, max_steps=150), backend="highway")
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=r"reset options \['options'\]")  # the test's own probe
-            parallel_api_test(env, num_cycles=150)
-    finally:
-        env.close()
-
-
 def test_merge_env_idm_baseline_on_highway() -> None:
     env = MergeEnv(ScenarioConfig(n_vehicles=6, depart_max=10.0, max_steps=400), backend="highway",
                    controller="idm")

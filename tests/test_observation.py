@@ -182,7 +182,7 @@ def test_neighbours_and_history_in_sumo(spec: Callable[..., VehicleSpec]) -> Non
             _, _, _, _, infos = env.step({a: 4 for a in env.agents})  # 4: 0 m/s^2, keep the speed
             own0.append(env.obs_array[0, :4].copy())
             own1.append(env.obs_array[1, :4].copy())
-            links = {a: (i["front"], i["opposite"]) for a, i in infos.items()}
+            links = {a: (env.agent_name(i["front"]), env.agent_name(i["opposite"])) for a, i in infos.items()}
             assert links["veh02"] == (None, None)
             if env.snapshot.s[1] < cfg.merge_position:
                 before += 1

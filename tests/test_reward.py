@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pamerge.config import PRESETS, RewardWeights, ScenarioConfig
-from pamerge.env import MergeEnv
+from pamerge.env import MergeEnv, info_terms
 from pamerge.reward import TERMS, reward_terms, total_reward
 from pamerge.sim import ROAD_HIGHWAY as HW, ROAD_RAMP as RAMP, Snapshot
 
@@ -89,11 +89,11 @@ def test_env_reward_is_the_sum_of_its_reported_terms() -> None:
             assert len(set(rewards.values())) == 1  # one team reward for everyone
             r = next(iter(rewards.values()))
             for info in infos.values():
-                assert set(info["terms"]) == set(TERMS)
-                assert total_reward(info["terms"]) == pytest.approx(r, rel=1e-12, abs=1e-12)
+                assert set(info_terms(info)) == set(TERMS)
+                assert total_reward(info_terms(info)) == pytest.approx(r, rel=1e-12, abs=1e-12)
             if steps == 20:  # a plain step (no empty-network fast-forward): recompute from the snapshot
                 again = reward_terms(env.snapshot, np.ones(env.scenario.n_vehicles, bool), env.scenario, env.weights)
-                assert again == pytest.approx(next(iter(infos.values()))["terms"])
+                assert again == pytest.approx(info_terms(next(iter(infos.values()))))
             returned += r
             steps += 1
         metrics = env.episode_metrics()

@@ -81,9 +81,8 @@ class SumoSimulator:
         self.net = net_for(cfg)
         self._api: Any = None
         self._label: str | None = None
-        self._tmp = tempfile.TemporaryDirectory(prefix="pamerge-sumo-")
-        self._additional = Path(self._tmp.name) / "types.add.xml"
-        self._additional.write_text(vehicle_types_xml(cfg))
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._write_additional()
         self.specs: list[VehicleSpec] = []
         self._slot: dict[str, int] = {}
         self._s0 = np.zeros(0)
@@ -92,7 +91,9 @@ class SumoSimulator:
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, vehicles: Sequence[VehicleSpec], seed: int, controlled: bool = True) -> Snapshot:
         """Start SUMO at t = 0 with ``vehicles`` scheduled (see :class:`pamerge.sim.Simulator`)."""
-        self.close()
+        self._stop()
+        if self._tmp is None:  # closed before: SUMO needs its additional file again
+            self._write_additional()
         sumo_home()
         binary = sumo_binary("sumo-gui" if self.gui else "sumo")
         cmd = sumo_command(binary, self.net, self._additional, self.cfg, seed)
@@ -101,7 +102,7 @@ class SumoSimulator:
 
             owner = _LIBSUMO_OWNER[0]
             if owner is not None and owner is not self:
-                owner.close()
+                owner._stop()
                 owner._taken_over = True
             libsumo.start(cmd)
             _LIBSUMO_OWNER[0] = self
@@ -141,8 +142,20 @@ class SumoSimulator:
         self._last = Snapshot.empty(len(self.specs), 0.0)
         return self._last
 
+    def _write_additional(self) -> None:
+        self._tmp = tempfile.TemporaryDirectory(prefix="pamerge-sumo-")
+        self._additional = Path(self._tmp.name) / "types.add.xml"
+        self._additional.write_text(vehicle_types_xml(self.cfg))
+
     def close(self) -> None:
-        """Stop SUMO; safe to call twice."""
+        """Stop SUMO and remove its temporary folder now (not at garbage collection); safe to call twice."""
+        self._stop()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def _stop(self) -> None:
+        """Stop SUMO, keeping the temporary folder for the next :meth:`start`."""
         if self._api is None:
             return
         try:
@@ -155,8 +168,7 @@ class SumoSimulator:
 
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
-            self.close()
-            self._tmp.cleanup()  # explicitly, so Python does not warn about an implicit cleanup
+            self.close()  # removes the folder explicitly, so Python does not warn about an implicit cleanup
         except Exception:  # noqa: BLE001
             pass
 
