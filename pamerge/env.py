@@ -17,7 +17,8 @@ keeps its speed (0 m/s^2). Each agent receives the team reward r(t). ``infos[age
 ``pad_absent=True`` is for fixed-agent clients (TorchRL's ``PettingZooWrapper``, BenchMARL): every
 dict then holds every possible agent from ``reset`` on; an absent agent (not departed yet, or gone) has
 a zero observation, ``alive = False``, the team reward, and is done once it has left (or when the
-episode ends). ``agents`` still lists only the vehicles in the network.
+episode ends). ``agents`` still lists only the vehicles in the network, and actions for other agents
+are checked but not applied (such clients send one for every slot).
 
 :meth:`episode_metrics` covers the transitions made by :meth:`step` (from the state ``reset`` returns
 on), so its ``reward`` is the return the agents received.

@@ -178,7 +178,8 @@ class SumoSimulator:
         if self._api is None:
             if getattr(self, "_taken_over", False):
                 raise RuntimeError("this SUMO simulation was closed because another libsumo simulation started "
-                                   "in this process (libsumo runs one at a time); call reset() to restart it")
+                                   "in this process (libsumo runs one simulation per process); call reset() to "
+                                   "restart it, or run several with connection='traci' or one process each")
             raise RuntimeError("the simulator is not running: call start() (MergeEnv.reset()) first")
         api, dt = self._api, self.cfg.step_length
         if accelerations:
