@@ -179,6 +179,7 @@ CLI_CASES = [
      "holds references to code (posix.system)"),
     ("plain pickle, os.system", lambda f: _ev("--checkpoint", str(f["pickle"]), "--out", f"{f['root']}/p.json"),
      "holds references to code (posix.system)"),
+    ("demo --out a file", lambda f: ["demo", "--preset", "tiny", "--out", str(f["file"])], "is a file; give a folder"),
     ("record --out a directory", lambda f: ["record", "--policy", "idm", "--preset", "tiny", "--out", f"{f['dir']}.rrd"],
      "is a directory; give a file name ending in .rrd"),
 ]

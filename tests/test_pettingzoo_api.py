@@ -13,8 +13,9 @@ the second env takes the simulation over and the first says so.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
-from typing import Callable
+from typing import Iterator
 
 import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, state_test
@@ -33,39 +34,37 @@ def _env(backend: str, **kwargs: object) -> MergeEnv:
     return env
 
 
-def _strict() -> warnings.catch_warnings:
+@contextlib.contextmanager
+def _strict() -> Iterator[None]:
     """PettingZoo's tests report most problems as warnings: make them errors, except known, legitimate ones."""
-    ctx = warnings.catch_warnings()
-    ctx.__enter__()
-    warnings.filterwarnings("error", module="pettingzoo.test")      # e.g. "Live agent was not given ..."
-    warnings.filterwarnings("ignore", message=r"reset options \['options'\]")  # the tests' own reset probe
-    # The information state holds positions in m and speeds in m/s with no natural bound.
-    warnings.filterwarnings("ignore", message=r".*(minimum|maximum) (state|observation) space value is.*infinity")
-    warnings.filterwarnings("ignore", message=r"State numpy array is all zeros")  # before the first departure
-    # A naming style advice ("player_0"); the vehicles are veh00, veh01, ... (SUMO ids, recordings).
-    warnings.filterwarnings("ignore", message=r"We recommend agents to be named")
-    return ctx
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", module="pettingzoo.test")      # e.g. "Live agent was not given ..."
+        warnings.filterwarnings("ignore", message=r"reset options \['options'\]")  # the tests' own reset probe
+        # The information state holds positions in m and speeds in m/s with no natural bound.
+        warnings.filterwarnings("ignore", message=r".*(minimum|maximum) (state|observation) space value is.*infinity")
+        warnings.filterwarnings("ignore", message=r"State numpy array is all zeros")  # before the first departure
+        # A naming style advice ("player_0"); the vehicles are veh00, veh01, ... (SUMO ids, recordings).
+        warnings.filterwarnings("ignore", message=r"We recommend agents to be named")
+        yield
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_parallel_api(backend: str) -> None:
     env = _env(backend)
-    ctx = _strict()
     try:
-        parallel_api_test(env, num_cycles=1000)
+        with _strict():
+            parallel_api_test(env, num_cycles=1000)
     finally:
-        ctx.__exit__(None, None, None)
         env.close()
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_aec_api_on_the_conversion(backend: str) -> None:
     env = _env(backend)
-    ctx = _strict()
     try:
-        api_test(parallel_to_aec(env), num_cycles=1000)
+        with _strict():
+            api_test(parallel_to_aec(env), num_cycles=1000)
     finally:
-        ctx.__exit__(None, None, None)
         env.close()
 
 
@@ -73,23 +72,18 @@ def test_aec_api_on_the_conversion(backend: str) -> None:
 def test_state(backend: str) -> None:
     """One env behind both views (libsumo runs one simulation per process)."""
     env = _env(backend)
-    ctx = _strict()
     try:
         assert env.state_space.shape == (TINY.state_dim,) and env.state_space.dtype.name == "float32"
-        state_test(parallel_to_aec(env), env, num_cycles=200)
+        with _strict():
+            state_test(parallel_to_aec(env), env, num_cycles=200)
     finally:
-        ctx.__exit__(None, None, None)
         env.close()
 
 
 @pytest.mark.parametrize("backend, connection", [("sumo", "traci"), ("highway", "libsumo")])
 def test_parallel_seed(backend: str, connection: str) -> None:
-    make: Callable[[], MergeEnv] = lambda: _env(backend, connection=connection)  # noqa: E731
-    ctx = _strict()
-    try:
-        parallel_seed_test(make, num_cycles=500)
-    finally:
-        ctx.__exit__(None, None, None)
+    with _strict():
+        parallel_seed_test(lambda: _env(backend, connection=connection), num_cycles=500)
 
 
 def test_parallel_seed_on_libsumo_says_one_simulation_per_process() -> None:
