@@ -30,9 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used for ``--help`` in the README)."""
     p = argparse.ArgumentParser(prog="pamerge", description="Partial-attention QMIX for safe highway merging.")
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    # --debug also after the command (pamerge train --debug ...); SUPPRESS keeps the top level's value otherwise.
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback")
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("train", help="train PA-QMIX or VQMIX")
+    t = sub.add_parser("train", parents=[debug], help="train PA-QMIX or VQMIX")
     t.add_argument("--preset", choices=sorted(PRESETS), default="small")
     t.add_argument("--algo", choices=("pa-qmix", "vqmix"), default="pa-qmix")
     t.add_argument("--backend", choices=BACKENDS, default="sumo")
@@ -42,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--no-progress", action="store_true")
 
-    e = sub.add_parser("evaluate", help="evaluate policies on held-out scenario seeds")
+    e = sub.add_parser("evaluate", parents=[debug], help="evaluate policies on held-out scenario seeds")
     e.add_argument("--checkpoint", action="extend", nargs="+", default=[], metavar="[LABEL=]PATH",
                    help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
                         "by default the algorithm, so training seeds of one algorithm are pooled")
@@ -54,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)")
     e.add_argument("--out", type=Path, required=True, help="JSON file")
 
-    r = sub.add_parser("record", help="record one episode into a rerun .rrd file")
+    r = sub.add_parser("record", parents=[debug], help="record one episode into a rerun .rrd file")
     r.add_argument("--checkpoint", type=Path, default=None)
     r.add_argument("--policy", choices=("checkpoint", "idm", "random"), default="checkpoint")
     r.add_argument("--seed", type=int, default=0)
@@ -66,14 +69,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
 
-    d = sub.add_parser("demo", help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
+    d = sub.add_parser("demo", parents=[debug], help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.add_argument("--preset", choices=sorted(PRESETS), default="small")
     d.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
 
-    b = sub.add_parser("bench", help="run a benchmark from benchmarks/")
+    b = sub.add_parser("bench", parents=[debug], help="run a benchmark from benchmarks/")
     b.add_argument("which", choices=sorted(BENCHMARKS), nargs="?", default="env")
     b.add_argument("args", nargs=argparse.REMAINDER)
     return p

@@ -94,7 +94,8 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     total = episodes if episodes is not None else tc.episodes
     if total < 1:
         raise ValueError(f"episodes = {total} is invalid: must be >= 1")
-    check_writable_dir(out)  # before any simulation: a bad --out fails now, not after the first checkpoint
+    if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not at the first checkpoint
+        check_writable_dir(out)
 
     # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
     torch.manual_seed(seed)

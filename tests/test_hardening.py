@@ -223,9 +223,11 @@ def test_cli_unwritable_out_is_found_before_any_work(argv: Callable, match: str,
     assert match in _one_line_error(argv(), capsys)
 
 
-def test_debug_shows_the_traceback(files: dict) -> None:
+@pytest.mark.parametrize("where", ["before the command", "after it"])
+def test_debug_shows_the_traceback(files: dict, where: str) -> None:
+    argv = _ev("--workers", "0", "--out", f"{files['root']}/dbg.json")
     with pytest.raises(ValueError, match="workers = 0 is invalid"):
-        main(["--debug", *_ev("--workers", "0", "--out", f"{files['root']}/dbg.json")])
+        main(["--debug", *argv] if where == "before the command" else [*argv, "--debug"])
 
 
 def test_any_error_becomes_one_line() -> None:
