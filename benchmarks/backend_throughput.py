@@ -109,8 +109,8 @@ def bench_env(backend: str, cfg: ScenarioConfig, seed: int, steps: int, jitter: 
                 start = time.perf_counter()
                 env.step(actions)
                 seconds += time.perf_counter() - start
-                present += int(env.snapshot.present.sum())
-                collisions += env.snapshot.n_collisions
+                present += int(env.last_transition.snapshot.present.sum())
+                collisions += env.last_transition.collisions
                 done += 1
     finally:
         env.close()

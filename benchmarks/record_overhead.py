@@ -2,8 +2,8 @@
 
 Three loops run the same scenario seed, side by side in one run:
 
-* ``episode``: ``policy.act`` (the utility network on all N slots: Q-values and attention) and
-  ``env.step`` -- what evaluation does;
+* ``episode``: :func:`pamerge.runner.rollout` -- ``policy.act`` (the utility network on all N slots:
+  Q-values and attention) and ``env.step_slots`` -- what evaluation does;
 * ``trace``: the same through :func:`pamerge.record.trace_episode`, which also keeps what a recording
   shows (positions, neighbours, attention, Q-values, rewards) in memory;
 * ``recording``: :func:`pamerge.record.record_episode`, the trace plus writing the ``.rrd`` file.
@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from pamerge.config import PRESETS, ScenarioConfig
@@ -41,6 +42,8 @@ from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
 from pamerge.policies import QMIXPolicy, load_policy
 from pamerge.record import record_episode, trace_episode
+from pamerge.runner import rollout
+from pamerge.transition import Transition
 
 __all__ = ["KeepSpeed", "Timing", "scenario_from_args", "main"]
 
@@ -60,10 +63,10 @@ class KeepSpeed:
         """The inner policy's Q-values of the last call, ``(N, A)``."""
         return self.inner.last_q
 
-    def act(self, env: MergeEnv) -> dict[str, int]:
+    def act(self, state: Transition) -> np.ndarray:
         """Compute what the policy would do, then return "keep the speed" for every agent."""
-        self.inner.act(env)
-        return {a: KEEP_SPEED for a in env.agents}
+        self.inner.act(state)
+        return np.where(state.acting, KEEP_SPEED, -1)
 
 
 @dataclass(frozen=True)
@@ -132,12 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = out_dir / "episode.rrd"
 
     def episode() -> tuple[int, int]:
-        env.reset(seed=args.seed)
-        steps = 0
-        while env.agents:
-            env.step(actor.act(env))
-            steps += 1
-        return steps, 0
+        return sum(1 for _ in rollout(env, actor, args.seed)), 0
 
     def trace() -> tuple[int, int]:
         return trace_episode(actor, env, args.seed).steps, 0  # type: ignore[arg-type]

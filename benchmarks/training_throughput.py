@@ -18,16 +18,18 @@ import time
 import numpy as np
 import torch
 
+from pamerge.algorithms import ALGOS, get_algorithm
 from pamerge.config import get_preset
 from pamerge.env import MergeEnv
-from pamerge.qmix import QMixLearner, epsilon_greedy
+from pamerge.qmix import EpsilonGreedyActor, QMixLearner
 from pamerge.replay import ReplayBuffer
+from pamerge.runner import rollout
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper")
-    ap.add_argument("--algo", default="pa-qmix", choices=("pa-qmix", "vqmix"))
+    ap.add_argument("--algo", default="pa-qmix", choices=ALGOS)
     ap.add_argument("--steps", type=int, default=1500, help="environment steps to time")
     ap.add_argument("--updates", type=int, default=60, help="gradient updates to time")
     ap.add_argument("--threads", type=int, default=2)
@@ -36,27 +38,28 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(a.threads)
     p = get_preset(a.preset)
     sc, tc = p.scenario, p.train
-    learner = QMixLearner(sc, p.model, tc, attention=a.algo == "pa-qmix")
+    learner = QMixLearner(sc, p.model, tc, attention=get_algorithm(a.algo).attention)
     replay = ReplayBuffer(max(a.steps + 10, 1000), sc.n_vehicles, sc.window)
     env = MergeEnv(sc, p.reward, seed=0)
     rng = np.random.default_rng(0)
 
     # -- acting: env steps with network inference and replay writes --------------------------------
+    actor = EpsilonGreedyActor(learner, rng, a.eps)
     steps, episodes, ep_lengths, present = 0, 0, [], []
     t0 = time.perf_counter()
     while steps < a.steps:
-        env.reset(seed=episodes)
-        j = replay.add_record(episodes, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
-        n = 0
-        while env.agents and steps < a.steps:
-            acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, a.eps, rng)
-            _, rew, *_ = env.step(env.actions_from_slots(acts))
-            replay.set_outcome(j, np.maximum(acts, 0), next(iter(rew.values())), not env.agents)
-            j = replay.add_record(episodes, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
-            present.append(int(env.alive.sum()))
-            steps, n = steps + 1, n + 1
-        if not env.agents:
-            ep_lengths.append(env.t)
+        j = -1
+        for step in rollout(env, actor, episodes):
+            if j < 0:
+                j = replay.add(episodes, step.state)
+            replay.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
+            j = replay.add(episodes, step.next)
+            present.append(int(step.next.alive.sum()))
+            steps += 1
+            if step.next.done:
+                ep_lengths.append(step.next.t)
+            elif steps >= a.steps:
+                break
         episodes += 1
     act_s = time.perf_counter() - t0
     env.close()

@@ -19,12 +19,12 @@ from typing import Any, Callable
 
 import torch
 
+from pamerge.algorithms import ALGOS
+
 __all__ = ["FORMAT", "ALGOS", "CheckpointError", "atomic_write", "save_checkpoint", "load_checkpoint"]
 
 FORMAT = "pamerge-qmix"
 VERSION = 1
-ALGOS = ("pa-qmix", "vqmix")
-"""Learned algorithms: partial-attention QMIX and the no-attention ablation."""
 
 
 class CheckpointError(ValueError):

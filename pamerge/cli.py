@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from pamerge.algorithms import ALGOS
 from pamerge.config import BACKENDS, PRESETS, get_preset
 
 __all__ = ["main", "build_parser"]
@@ -30,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train PA-QMIX or VQMIX")
     t.add_argument("--preset", choices=sorted(PRESETS), default="small")
-    t.add_argument("--algo", choices=("pa-qmix", "vqmix"), default="pa-qmix")
+    t.add_argument("--algo", choices=ALGOS, default="pa-qmix")
     t.add_argument("--backend", choices=BACKENDS, default="sumo")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", type=Path, required=True, help="run folder")
@@ -97,7 +98,7 @@ def _evaluate(a: argparse.Namespace) -> None:
         specs.append(PolicySpec(data["algo"], ck, label or None))
         preset = preset or Preset.from_dict(data["preset"])
     for name in a.policy:
-        if name in ("pa-qmix", "vqmix"):
+        if name in ALGOS:
             raise ValueError(f"policy {name!r} comes from a checkpoint: pass --checkpoint PATH instead")
         specs.append(PolicySpec(name))
     if not specs:
@@ -109,9 +110,39 @@ def _evaluate(a: argparse.Namespace) -> None:
 
 
 def _record(a: argparse.Namespace) -> None:
-    from pamerge.record import record_cli
+    """``pamerge record``: one policy's episode, or IDM beside a checkpoint's policy (``--compare``)."""
+    from pamerge.checkpoint import load_checkpoint
+    from pamerge.config import Preset
+    from pamerge.env import MergeEnv
+    from pamerge.policies import load_policy, make_policy
+    from pamerge.record import check_output, record_comparison, record_episode
+    from pamerge.seeds import check_seed
 
-    record_cli(a)
+    seed, out = check_seed(a.seed), check_output(a.out)
+    preset = get_preset(a.preset) if a.preset else None
+    if a.policy == "checkpoint":
+        if a.checkpoint is None:
+            raise ValueError("--policy checkpoint needs --checkpoint PATH (or choose --policy idm or random)")
+        learned = load_policy(a.checkpoint)
+        preset = preset or learned.preset
+        if a.compare:
+            for s in record_comparison(learned, seed, out, scenario=preset.scenario, backend=a.backend,
+                                       focus_agent=a.focus):
+                print(s.describe())
+            return
+        policy = learned
+    else:
+        if a.compare:
+            raise ValueError("--compare records IDM beside a learned policy: use --policy checkpoint --checkpoint C")
+        if preset is None and a.checkpoint is not None:  # the checkpoint's scenario, for comparable seeds
+            preset = Preset.from_dict(load_checkpoint(a.checkpoint)["preset"])
+        preset = preset or get_preset("small")
+        policy = make_policy(a.policy, seed=seed, n_actions=preset.scenario.n_actions)
+    env = MergeEnv(preset.scenario, preset.reward, backend=a.backend, controller=policy.controller, seed=seed)
+    try:
+        print(record_episode(policy, env, seed, out, focus_agent=a.focus).describe())
+    finally:
+        env.close()
 
 
 def _demo(a: argparse.Namespace) -> None:
@@ -122,7 +153,7 @@ def _demo(a: argparse.Namespace) -> None:
     preset, out = get_preset(a.preset), a.out
     t0 = time.perf_counter()
     runs = {}
-    for algo in ("pa-qmix", "vqmix"):
+    for algo in ALGOS:
         run = out / f"{algo}-seed{a.seed}"
         resume = (run / "checkpoint.pt").exists()
         print(f"[demo] training {algo} ({a.preset} preset, seed {a.seed}){' - resuming' if resume else ''}")

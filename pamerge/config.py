@@ -23,6 +23,8 @@ from typing import Any
 __all__ = [
     "ACCELERATIONS",
     "BACKENDS",
+    "N_FEATURES",
+    "obs_dim_for",
     "ScenarioConfig",
     "RewardWeights",
     "ModelConfig",
@@ -37,6 +39,17 @@ ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 
 
 #: Simulators that can run the merge.
 BACKENDS: tuple[str, ...] = ("sumo", "highway")
+
+#: Kinematic features per vehicle and time step: (x, y, v, a).
+N_FEATURES = 4
+
+
+def obs_dim_for(window: int) -> int:
+    """Length of the information state S_i(t) for window ``w``: ``4 + 8 (w + 1)`` (84 for w = 9).
+
+    The one place this formula is written: own state, then the front and opposite vehicles' histories.
+    """
+    return N_FEATURES + 2 * N_FEATURES * (window + 1)
 
 
 def _fail(owner: object, name: str, value: Any, allowed: str) -> None:
@@ -162,7 +175,7 @@ class ScenarioConfig:
     @property
     def obs_dim(self) -> int:
         """Length of the information state S_i(t): 4 + 8 (w + 1) (84 for w = 9)."""
-        return 4 + 8 * (self.window + 1)
+        return obs_dim_for(self.window)
 
     @property
     def state_dim(self) -> int:

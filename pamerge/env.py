@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from gymnasium import spaces
@@ -40,6 +40,7 @@ from pamerge.observation import NONE, KinematicHistory, information_states, neig
 from pamerge.reward import TERMS, reward_terms, total_reward
 from pamerge.scenario import VehicleSpec, agent_name, sample_vehicles
 from pamerge.sim import Simulator, Snapshot
+from pamerge.transition import Transition
 
 __all__ = ["MergeEnv", "CONTROLLERS"]
 
@@ -59,6 +60,16 @@ def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, conn
 
         return HighwaySimulator(cfg)
     raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
+
+
+def _action_index(act: Any, n: int, agent: str) -> int:
+    """One agent's action as an index in ``[0, n)``: Python or numpy integers (0-d arrays included),
+    never floats or bools (``4.7`` or ``True`` would otherwise be truncated silently)."""
+    if isinstance(act, np.ndarray) and act.shape == ():
+        act = act[()]
+    if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
+        raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
+    return int(act)
 
 
 class MergeEnv(ParallelEnv):
@@ -101,6 +112,12 @@ class MergeEnv(ParallelEnv):
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
         self._driven = np.ones(cfg.n_vehicles, dtype=bool)  # every vehicle is an agent (or IDM-driven)
         self._arrived = np.zeros(cfg.n_vehicles, dtype=bool)  # arrived during the current step() call
+        self.snapshot_hooks: list[Callable[[Snapshot], None]] = []
+        """Called with every simulation step's :class:`~pamerge.sim.Snapshot` inside ``step``/``step_slots``
+        (fast-forwarded steps included, the steps ``reset`` runs before the first departure not): a
+        public per-step observer, e.g. to recompute the reward terms under other weights."""
+        self.last_transition: Transition | None = None
+        """What the last ``reset``/``step`` produced, as a slot-indexed :class:`~pamerge.transition.Transition`."""
 
     # -- spaces ------------------------------------------------------------------------------------
     @functools.lru_cache(maxsize=None)
@@ -143,42 +160,62 @@ class MergeEnv(ParallelEnv):
         self._finished[:] = False
         self.agents = []
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
-        self._advance_while_empty({})
+        self._advance_while_empty(self._zero_terms(), hooks=False)
         # The steps run before the first vehicle appears are part of the initial state, not of any
         # transition an agent is rewarded for: the episode metrics start from the state returned here,
         # so metrics["reward"] is the sum of the rewards step() returns.
         self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
         self._observe()
         self.agents = self._alive_names()
+        over = not self.agents   # max_steps ran out before the first departure
+        self._transition(self._zero_terms(), 0, terminated=False, truncated=over)
         return self._obs_dict(self.agents), self._info_dict(self.agents, self._zero_terms())
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        """Apply one action per agent for one step; see the module docstring for the rules."""
+        """Apply one action per agent for one step; see the module docstring for the rules.
+
+        The PettingZoo face of :meth:`step_slots`: agent names in, per-agent dicts out.
+        """
         if self.episode_seed is None:
             raise RuntimeError("call reset() before step()")
-        accel = self._accelerations(actions)
+        slots = self._slot_actions(actions)
         before = list(self.agents)
-        self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
-        terms = self._advance(accel)
-        done_episode = terms["__collision"] > 0 or self.t >= self.scenario.max_steps
-        if not done_episode:
-            terms = self._advance_while_empty(terms)
-            done_episode = self.t >= self.scenario.max_steps
-        collided = terms.pop("__collision") > 0
-        self._observe()
+        tr = self.step_slots(slots)
         keys = before + [a for a in self._alive_names() if a not in before]
-        r = total_reward(terms)
         # Not snapshot.arrived: a vehicle that arrived before a fast-forward is not in the last snapshot's flags.
-        terminated = {a: bool(collided or self._arrived[self._slot[a]]) for a in keys}
+        collided = tr.collisions > 0
+        terminated = {a: bool(collided or tr.arrived[self._slot[a]]) for a in keys}
         truncated = {a: bool(self.t >= self.scenario.max_steps and not terminated[a]) for a in keys}
-        if collided or done_episode:
+        r = tr.reward
+        return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, tr.terms))
+
+    def step_slots(self, actions: np.ndarray | None = None) -> Transition:
+        """One step from an ``(N,)`` int array of action indices by slot; the array-level step.
+
+        ``actions[i] = -1`` (or a slot that is not an agent now) means no command: the vehicle keeps
+        its speed. ``None`` is the same as all -1 (and the only input ``controller="idm"`` accepts,
+        besides all -1). Returns the :class:`~pamerge.transition.Transition` (also kept in
+        :attr:`last_transition`); ``agents`` is updated as :meth:`step` does.
+        """
+        if self.episode_seed is None:
+            raise RuntimeError("call reset() before step_slots()")
+        accel = self._accelerations(self._check_slot_actions(actions))
+        self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
+        terms, collisions = self._advance(accel)
+        if collisions == 0 and self.t < self.scenario.max_steps:
+            collisions = self._advance_while_empty(terms)
+        self._observe()
+        collided = collisions > 0
+        if collided or self.t >= self.scenario.max_steps:
             self.agents = []
-        else:
-            self.agents = [a for a in keys if not (terminated[a] or truncated[a])]
-        for a in keys:
-            if terminated[a] or truncated[a]:
-                self._finished[self._slot[a]] = True
-        return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, terms))
+        else:   # arrived vehicles leave; the episode is over once nobody is left and nobody is to come
+            self._finished |= self._arrived
+            alive = self._alive_names()
+            stay = [a for a in self.agents if self.alive[self._slot[a]]]       # PettingZoo order: order
+            self.agents = stay + [a for a in alive if a not in stay]          # of appearance
+        over = not self.agents
+        terminated = collided or (over and self.t < self.scenario.max_steps)
+        return self._transition(terms, collisions, terminated=terminated, truncated=over and not terminated)
 
     def actions_from_slots(self, per_slot: np.ndarray) -> dict[str, int]:
         """The actions dict for ``env.agents`` from an ``(N,)`` array indexed by slot (learning code's layout)."""
@@ -191,6 +228,10 @@ class MergeEnv(ParallelEnv):
     def state(self) -> np.ndarray:
         """The mixer's global state: all N slots' information states, concatenated (zeros when absent)."""
         return self.obs_array.reshape(-1).copy()
+
+    def lane_shapes(self) -> dict[str, np.ndarray]:
+        """Centre lines of all lanes, ``{lane_id: (P, 2) array of x, y}`` in m (for drawing and recording)."""
+        return self.sim.lane_shapes()
 
     def close(self) -> None:
         """Stop the simulator."""
@@ -219,60 +260,100 @@ class MergeEnv(ParallelEnv):
                                  f"length = ScenarioConfig.vehicle_length = {cfg.vehicle_length} m")
         return specs
 
-    def _accelerations(self, actions: dict[str, Any]) -> dict[int, float]:
+    def _slot_actions(self, actions: Any) -> np.ndarray | None:
+        """A PettingZoo actions dict as an ``(N,)`` slot array (-1: no command); checks every entry."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action index}}, got {type(actions).__name__} "
+                             f"{actions!r:.60}")
         if self.controller == "idm":
             if actions:
                 raise ValueError("controller='idm' drives every vehicle itself: pass an empty actions dict")
-            return {}
+            return None
         n = self.scenario.n_actions
+        out = np.full(self.scenario.n_vehicles, -1, dtype=np.int64)
         for agent, act in actions.items():
             if agent not in self._slot:
                 raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
-            if type(act) is int and 0 <= act < n:  # the common case, checked first because it is cheap
-                continue
-            if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
-                if not (isinstance(act, np.ndarray) and act.shape == () and 0 <= int(act) < n):
-                    raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
+            if not (type(act) is int and 0 <= act < n):  # the common case, checked first because it is cheap
+                act = _action_index(act, n, agent)
+            out[self._slot[agent]] = act
+        return out
+
+    def _check_slot_actions(self, actions: Any) -> np.ndarray | None:
+        """Validate a :meth:`step_slots` input: ``None`` or an ``(N,)`` integer array in ``[-1, n_actions)``."""
+        if actions is None:
+            return None
+        arr = np.asarray(actions)
+        n, n_slots = self.scenario.n_actions, self.scenario.n_vehicles
+        if arr.shape != (n_slots,) or not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"actions must be an ({n_slots},) integer array (one action index per slot, -1 for "
+                             f"none); got shape {arr.shape} dtype {arr.dtype}")
+        if arr.min(initial=-1) < -1 or arr.max(initial=-1) >= n:
+            raise ValueError(f"actions {arr.tolist()} are invalid: each must be -1 (none) or in [0, {n})")
+        if self.controller == "idm":
+            if (arr >= 0).any():
+                raise ValueError("controller='idm' drives every vehicle itself: pass actions=None (or all -1)")
+            return None
+        return arr
+
+    def _accelerations(self, actions: np.ndarray | None) -> dict[int, float]:
+        """Commanded accelerations of the agents in the network, by slot (no command: keep the speed)."""
         agents = self.agents
-        if not agents:
+        if actions is None or not agents:
             return {}
         dt, v_max = self.scenario.step_length, self.scenario.v_max
         k = len(agents)
         slots = np.fromiter((self._slot[a] for a in agents), np.int64, k)                         # (K,)
-        index = np.fromiter((int(actions.get(a, self._keep_speed)) for a in agents), np.int64, k)  # (K,)
+        index = actions[slots]                                                                    # (K,)
+        index = np.where(index >= 0, index, self._keep_speed)
         v = self.snapshot.v[slots]                                                                # (K,) m/s
         acc = np.clip(self._acc[index], -v / dt, (v_max - v) / dt)  # m/s^2: the speed stays in [0, v_max]
         return dict(zip(slots.tolist(), acc.tolist()))
 
-    def _advance(self, accel: dict[int, float]) -> dict[str, float]:
+    def _advance(self, accel: dict[int, float], hooks: bool = True) -> tuple[dict[str, float], int]:
+        """One simulation step: its reward terms and its number of collisions."""
         snap = self.sim.step(accel)
         self.snapshot = snap
+        if hooks:
+            for hook in self.snapshot_hooks:
+                hook(snap)
         self.history.push(snap)
         self.t += 1
         terms = reward_terms(snap, self._driven, self.scenario, self.weights)
         self.metrics.add(snap, terms, total_reward(terms))
-        terms["__collision"] = snap.n_collisions
         self.alive = snap.present & ~self._finished
         self._seen |= snap.present | snap.arrived
         self._arrived |= snap.arrived
-        return terms
+        return terms, snap.n_collisions
 
-    def _advance_while_empty(self, terms: dict[str, float]) -> dict[str, float]:
-        """Step with no actions while nobody is in the network but vehicles are still to come."""
+    def _advance_while_empty(self, terms: dict[str, float], hooks: bool = True) -> int:
+        """Step with no actions while nobody is in the network but vehicles are still to come; adds the
+        steps' reward terms into ``terms`` and returns their collisions."""
+        collisions = 0
         while not self.alive.any() and not self._seen.all() and self.t < self.scenario.max_steps:
-            more = self._advance({})
+            more, collisions = self._advance({}, hooks)
             for k, val in more.items():
-                terms[k] = terms.get(k, 0.0) + val
-            if more["__collision"] > 0:
+                terms[k] += val
+            if collisions > 0:
                 break
-        return terms
+        return collisions
+
+    def _transition(self, terms: dict[str, float], collisions: int, *, terminated: bool,
+                    truncated: bool) -> Transition:
+        tr = Transition(t=self.t, frame=self.history.data[:, -1].copy(), front=self.front, opposite=self.opposite,
+                        alive=self.alive.copy(), obs=self.obs_array, reward=total_reward(terms), terms=terms,
+                        collisions=int(collisions), arrived=self._arrived.copy(), terminated=bool(terminated),
+                        truncated=bool(truncated), snapshot=self.snapshot, agents=tuple(self.agents),
+                        slots=np.fromiter((self._slot[a] for a in self.agents), np.int64, len(self.agents)))
+        self.last_transition = tr
+        return tr
 
     def _alive_names(self) -> list[str]:
         return [self.possible_agents[i] for i in np.flatnonzero(self.alive)]
 
     def _observe(self) -> None:
         self.front, self.opposite = neighbours(self.snapshot, self.scenario.merge_position)
-        self.obs_array = information_states(self.snapshot, self.history, self.front, self.opposite)
+        self.obs_array = information_states(self.history.data, self.front, self.opposite)
 
     def _obs_dict(self, keys: list[str]) -> dict[str, np.ndarray]:
         obs = self.obs_array.copy()  # one copy per step; each agent gets a row of it

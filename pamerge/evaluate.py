@@ -22,16 +22,14 @@ import torch
 from tqdm.auto import tqdm
 
 from pamerge.checkpoint import atomic_write
-from pamerge.config import Preset
+from pamerge.config import ACCELERATIONS, Preset
 from pamerge.env import MergeEnv
 from pamerge.policies import Policy, make_policy
-from pamerge.train import TRAIN_SEED_LIMIT
+from pamerge.runner import run_episode
+from pamerge.seeds import EVAL_SEED_BASE, eval_seeds
 
 __all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "evaluate", "summarise",
            "confidence_interval", "eval_seeds", "write_json"]
-
-EVAL_SEED_BASE = TRAIN_SEED_LIMIT
-"""First held-out scenario seed."""
 
 SUMMARY_METRICS = ("reward", "mean_speed", "mean_speed_highway", "mean_speed_ramp", "fuel_g", "collisions",
                    "collision_free", "arrivals", "waiting_time")
@@ -55,14 +53,9 @@ class PolicySpec:
         """The label results are grouped under (default: the name)."""
         return self.label or self.name
 
-    def build(self, seed: int = 0) -> Policy:
+    def build(self, seed: int = 0, n_actions: int = len(ACCELERATIONS)) -> Policy:
         """The policy object."""
-        return make_policy(self.name, self.checkpoint, seed)
-
-
-def eval_seeds(episodes: int) -> list[int]:
-    """The held-out scenario seeds of an evaluation of ``episodes`` episodes."""
-    return [EVAL_SEED_BASE + k for k in range(episodes)]
+        return make_policy(self.name, self.checkpoint, seed, n_actions)
 
 
 def confidence_interval(values: Sequence[float]) -> tuple[float, float]:
@@ -72,17 +65,6 @@ def confidence_interval(values: Sequence[float]) -> tuple[float, float]:
         return (float(x.mean()) if x.size else float("nan"), 0.0)
     t = _T95[x.size - 2] if x.size - 1 <= len(_T95) else 1.96
     return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(x.size))
-
-
-def run_episode(env: MergeEnv, policy: Policy, seed: int) -> dict[str, float]:
-    """One episode of ``policy`` on scenario ``seed``; its metrics (plus ``collision_free``)."""
-    env.reset(seed=seed)
-    while env.agents:
-        env.step(policy.act(env))
-    m = env.episode_metrics()
-    m["collision_free"] = float(m["collisions"] == 0)
-    m["seed"] = seed
-    return m
 
 
 def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dict[str, list[dict]]:
@@ -96,7 +78,7 @@ def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dic
         total = len(specs) * len(seeds)
         with tqdm(total=total, disable=not progress, desc="evaluate") as bar:
             for spec in specs:
-                policy = spec.build(seed=0)
+                policy = spec.build(seed=0, n_actions=preset.scenario.n_actions)
                 if policy.controller not in envs:
                     for e in envs.values():
                         e.close()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pamerge.config import N_FEATURES, obs_dim_for
 from pamerge.sim import Snapshot
 
 __all__ = ["NONE", "KinematicHistory", "neighbours", "information_states"]
@@ -35,7 +36,7 @@ class KinematicHistory:
     """
 
     def __init__(self, n: int, window: int) -> None:
-        self.data = np.zeros((n, window + 1, 4))  # (N, T, F)
+        self.data = np.zeros((n, window + 1, N_FEATURES))  # (N, T, F)
 
     def reset(self) -> None:
         """Forget everything (all rows zero)."""
@@ -74,16 +75,22 @@ def neighbours(snap: Snapshot, merge_x: float) -> tuple[np.ndarray, np.ndarray]:
     return front.astype(np.int64), opposite.astype(np.int64)
 
 
-def information_states(snap: Snapshot, history: KinematicHistory, front: np.ndarray,
-                       opposite: np.ndarray) -> np.ndarray:
-    """``(N, 4 + 8(w+1))`` float32 information states; rows of absent slots are all zeros."""
-    hist = history.data                                              # (N, T, F)
-    n, t, f = hist.shape
+def information_states(kin: np.ndarray, front: np.ndarray, opposite: np.ndarray) -> np.ndarray:
+    """Information states from kinematic windows: the one builder, used by the env and the replay alike.
+
+    ``kin``: ``(..., N, T, F)`` every slot's last ``T = w + 1`` kinematic states, oldest first (row
+    ``-1`` is now), zeros where the vehicle was absent; ``front`` / ``opposite``: ``(..., N)`` slots,
+    :data:`NONE` for none. Returns ``(..., N, 4 + 8T)`` float32 ``[S̄_i(t), vec(F_i(t)), vec(O_i(t))]``;
+    a slot whose vehicle is absent (zero newest row, no neighbours) gets an all-zero row.
+    """
+    *lead, n, t, f = kin.shape
+    b = int(np.prod(lead, dtype=np.int64))
+    flat = kin.reshape(b, n, t * f)                                             # (B, N, T*F)
     # One extra all-zero row at index N, which index NONE (= -1) picks: "no vehicle" needs no branch.
-    rows = np.concatenate([hist.reshape(n, t * f), np.zeros((1, t * f))])  # (N + 1, T*F)
-    obs = np.empty((n, 4 + 2 * t * f), dtype=np.float32)                  # (N, 4 + 8T)
-    obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3] = snap.x, snap.y, snap.v, snap.a   # own state S̄_i(t)
-    obs[:, 4:4 + t * f] = rows[front]                                     # vec(F_i(t)), row-major
-    obs[:, 4 + t * f:] = rows[opposite]                                   # vec(O_i(t))
-    obs[~snap.present] = 0.0
-    return obs
+    rows = np.concatenate([flat, np.zeros((b, 1, t * f), flat.dtype)], axis=1)  # (B, N + 1, T*F)
+    bi = np.arange(b)[:, None]                                                  # (B, 1)
+    obs = np.empty((b, n, obs_dim_for(t - 1)), dtype=np.float32)                # (B, N, 4 + 8T)
+    obs[:, :, :f] = flat[:, :, -f:]                                             # own state S̄_i(t)
+    obs[:, :, f:f + t * f] = rows[bi, front.reshape(b, n)]                      # vec(F_i(t)), row-major
+    obs[:, :, f + t * f:] = rows[bi, opposite.reshape(b, n)]                    # vec(O_i(t))
+    return obs.reshape(*lead, n, obs.shape[-1])

@@ -1,8 +1,10 @@
 """Policies that drive a :class:`~pamerge.env.MergeEnv`: learned (PA-QMIX, VQMIX), IDM and random.
 
 A policy has a ``name``, the env ``controller`` it needs (``"rl"``: it sends actions; ``"idm"``: SUMO or
-highway-env drives) and ``act(env) -> {agent: action}``. Learned policies act greedily (ε = 0) on each
-agent's own information state only: the mixer is not needed at execution (paper, IGM).
+highway-env drives) and ``act(state) -> (N,) action indices`` from the slot-indexed
+:class:`~pamerge.transition.Transition` it decides in (-1 = no command; ``None`` when the simulator
+drives). :func:`pamerge.runner.rollout` runs an episode with one. Learned policies act greedily
+(ε = 0) on each agent's own information state only: the mixer is not needed at execution (paper, IGM).
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from pamerge.checkpoint import ALGOS, load_checkpoint
-from pamerge.config import Preset
-from pamerge.env import MergeEnv
+from pamerge.algorithms import ALGOS, get_algorithm
+from pamerge.checkpoint import load_checkpoint
+from pamerge.config import ACCELERATIONS, Preset, obs_dim_for
 from pamerge.nn import AgentQNetwork
+from pamerge.transition import Transition
 
 __all__ = ["Policy", "QMIXPolicy", "IDMPolicy", "RandomPolicy", "load_policy", "make_policy", "POLICY_NAMES"]
 
@@ -29,8 +32,8 @@ class Policy(Protocol):
     name: str
     controller: str
 
-    def act(self, env: MergeEnv) -> dict[str, int]:
-        """Actions for ``env.agents`` now."""
+    def act(self, state: Transition) -> np.ndarray | None:
+        """``(N,)`` action indices for the agents of ``state`` (-1: none), or None (IDM drives)."""
         ...
 
 
@@ -44,14 +47,13 @@ class QMIXPolicy:
         self.last_q: np.ndarray | None = None      # (N, A) values of the last call, for recordings
 
     @torch.no_grad()
-    def act(self, env: MergeEnv) -> dict[str, int]:
-        """argmax_a Q_i(o_i, a) for every agent in the network."""
-        if env.scenario.window != self.agent.window:
-            raise ValueError(f"the policy was trained with w = {self.agent.window} but the env has "
-                             f"w = {env.scenario.window}")
-        self.last_q = self.agent(torch.from_numpy(env.obs_array)).numpy()   # (N, A)
-        best = self.last_q.argmax(-1)
-        return env.actions_from_slots(best)
+    def act(self, state: Transition) -> np.ndarray:
+        """argmax_a Q_i(o_i, a) for every agent in the network (-1 for the other slots)."""
+        if state.obs.shape[-1] != obs_dim_for(self.agent.window):
+            raise ValueError(f"the policy was trained with w = {self.agent.window} (information states of "
+                             f"{obs_dim_for(self.agent.window)} numbers) but the env gives {state.obs.shape[-1]}")
+        self.last_q = self.agent(torch.from_numpy(state.obs)).numpy()   # (N, A)
+        return np.where(state.acting, self.last_q.argmax(-1), -1)
 
 
 class IDMPolicy:
@@ -60,9 +62,9 @@ class IDMPolicy:
     name = "idm"
     controller = "idm"
 
-    def act(self, env: MergeEnv) -> dict[str, int]:
+    def act(self, state: Transition) -> None:
         """No actions: the simulator drives."""
-        return {}
+        return None
 
 
 class RandomPolicy:
@@ -71,13 +73,15 @@ class RandomPolicy:
     name = "random"
     controller = "rl"
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, n_actions: int = len(ACCELERATIONS)) -> None:
         self.rng = np.random.default_rng(seed)
+        self.n_actions = n_actions
 
-    def act(self, env: MergeEnv) -> dict[str, int]:
-        """A uniform action for every agent."""
-        n = env.scenario.n_actions
-        return {a: int(self.rng.integers(0, n)) for a in env.agents}
+    def act(self, state: Transition) -> np.ndarray:
+        """A uniform action for every agent (drawn in ``state.agents`` order)."""
+        out = np.full(len(state.alive), -1, dtype=np.int64)
+        out[state.slots] = self.rng.integers(0, self.n_actions, size=len(state.slots))
+        return out
 
 
 def load_policy(path: Path | str) -> QMIXPolicy:
@@ -85,7 +89,7 @@ def load_policy(path: Path | str) -> QMIXPolicy:
     data = load_checkpoint(path)
     preset = Preset.from_dict(data["preset"])
     sc = preset.scenario
-    agent = AgentQNetwork(preset.model, sc.window, sc.n_actions, attention=data["algo"] == "pa-qmix")
+    agent = AgentQNetwork(preset.model, sc.window, sc.n_actions, attention=get_algorithm(data["algo"]).attention)
     try:
         agent.load_state_dict(data["agent"])
     except RuntimeError as err:
@@ -94,14 +98,16 @@ def load_policy(path: Path | str) -> QMIXPolicy:
     return QMIXPolicy(agent, data["algo"], preset)
 
 
-def make_policy(name: str, checkpoint: Path | str | None = None, seed: int = 0) -> Policy:
-    """Resolve a policy name from the command line (the one place names become objects)."""
+def make_policy(name: str, checkpoint: Path | str | None = None, seed: int = 0,
+                n_actions: int = len(ACCELERATIONS)) -> Policy:
+    """Resolve a policy name from the command line (the one place names become objects);
+    ``seed`` and ``n_actions`` are the random policy's."""
     if name not in POLICY_NAMES:
         raise ValueError(f"policy = {name!r} is invalid: choose one of {list(POLICY_NAMES)}")
     if name == "idm":
         return IDMPolicy()
     if name == "random":
-        return RandomPolicy(seed)
+        return RandomPolicy(seed, n_actions)
     if checkpoint is None:
         raise ValueError(f"policy {name!r} needs a checkpoint (--checkpoint PATH)")
     policy = load_policy(checkpoint)

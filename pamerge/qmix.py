@@ -17,6 +17,7 @@ clipping, and a reward scale.
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from pamerge.nn import AgentQNetwork, QMixer
 from pamerge.replay import Batch
 
 __all__ = ["epsilon", "target_update_due", "td_target", "qmix_loss", "chosen_q", "greedy_q", "epsilon_greedy",
-           "QMixLearner"]
+           "EpsilonGreedyActor", "QMixLearner"]
 
 
 def epsilon(episode: int, cfg: TrainConfig) -> float:
@@ -69,6 +70,23 @@ def epsilon_greedy(q: np.ndarray, alive: np.ndarray, eps: float, rng: np.random.
     explore = rng.random(n) < eps
     random = rng.integers(0, a, size=n)
     return np.where(alive, np.where(explore, random, greedy), -1)
+
+
+class EpsilonGreedyActor:
+    """The exploring policy of training: :func:`epsilon_greedy` on the learner's online values.
+
+    Set ``epsilon`` before each episode; ``rng`` is the run's generator (exploration draws come from it).
+    """
+
+    name = "epsilon-greedy"
+    controller = "rl"
+
+    def __init__(self, learner: "QMixLearner", rng: np.random.Generator, epsilon: float = 1.0) -> None:
+        self.learner, self.rng, self.epsilon = learner, rng, epsilon
+
+    def act(self, state: Any) -> np.ndarray:
+        """``(N,)`` actions for ``state`` (a :class:`~pamerge.transition.Transition`), -1 where absent."""
+        return epsilon_greedy(self.learner.q_values(state.obs), state.alive, self.epsilon, self.rng)
 
 
 class QMixLearner:

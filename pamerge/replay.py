@@ -19,7 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ReplayBuffer", "Batch", "build_observations"]
+from pamerge.config import ACCELERATIONS, N_FEATURES
+from pamerge.observation import information_states
+from pamerge.transition import Transition
+
+__all__ = ["ReplayBuffer", "Batch", "index_dtype"]
 
 
 @dataclass
@@ -35,21 +39,12 @@ class Batch:
     next_alive: np.ndarray  # (B, N) bool: agents still in the network after the step
 
 
-def build_observations(kin: np.ndarray, valid: np.ndarray, front: np.ndarray, opposite: np.ndarray) -> np.ndarray:
-    """Information states from kinematic windows.
-
-    ``kin``: (B, T, N, 4) frames oldest first (row T-1 is now); ``valid``: (B, T) rows that exist;
-    ``front``/``opposite``: (B, N) slots, -1 for none. Returns (B, N, 4 + 8T) float32, the layout of
-    :func:`pamerge.observation.information_states`.
-    """
-    b, t, n, f = kin.shape
-    kin = np.where(valid[:, :, None, None], kin, 0.0)
-    own = kin[:, -1]                                                   # (B, N, F)
-    bi = np.arange(b)[:, None]                                         # (B, 1)
-    by_slot = kin.transpose(0, 2, 1, 3)                                # (B, N, T, F)
-    fh = np.where((front >= 0)[..., None, None], by_slot[bi, np.maximum(front, 0)], 0.0)     # (B, N, T, F)
-    oh = np.where((opposite >= 0)[..., None, None], by_slot[bi, np.maximum(opposite, 0)], 0.0)
-    return np.concatenate([own, fh.reshape(b, n, t * f), oh.reshape(b, n, t * f)], axis=2).astype(np.float32)
+def index_dtype(count: int) -> np.dtype:
+    """The smallest signed integer type holding ``-1 .. count - 1`` (slot numbers, action indices)."""
+    for dt in (np.int8, np.int16, np.int32):
+        if count - 1 <= np.iinfo(dt).max:
+            return np.dtype(dt)
+    return np.dtype(np.int64)
 
 
 class ReplayBuffer:
@@ -57,14 +52,15 @@ class ReplayBuffer:
 
     FIELDS = ("kin", "nbr", "alive", "actions", "reward", "done", "time", "episode")
 
-    def __init__(self, capacity: int, n_agents: int, window: int) -> None:
+    def __init__(self, capacity: int, n_agents: int, window: int, n_actions: int = len(ACCELERATIONS)) -> None:
         if capacity < 2:
             raise ValueError(f"capacity = {capacity} is invalid: must be >= 2")
-        self.capacity, self.n, self.window = capacity, n_agents, window
-        self.kin = np.zeros((capacity, n_agents, 4), np.float32)      # newest frame, zeros when absent
-        self.nbr = np.full((capacity, n_agents, 2), -1, np.int8)       # front, opposite slots
+        self.capacity, self.n, self.window, self.n_actions = capacity, n_agents, window, n_actions
+        self.kin = np.zeros((capacity, n_agents, N_FEATURES), np.float32)       # newest frame, zeros when absent
+        # Slots and actions in the smallest integer type that holds them (int8 up to 128 vehicles).
+        self.nbr = np.full((capacity, n_agents, 2), -1, index_dtype(n_agents))  # front, opposite slots
         self.alive = np.zeros((capacity, n_agents), bool)
-        self.actions = np.zeros((capacity, n_agents), np.int8)         # action taken from this record
+        self.actions = np.zeros((capacity, n_agents), index_dtype(n_actions))   # action taken from this record
         self.reward = np.zeros(capacity, np.float32)                   # reward that followed
         self.done = np.zeros(capacity, bool)                           # the episode ended after it
         self.time = np.zeros(capacity, np.int32)                       # simulation step of the frame
@@ -74,12 +70,11 @@ class ReplayBuffer:
         self._has_next = np.zeros(capacity, bool)                      # transition j -> j+1 is complete
 
     # -- writing -----------------------------------------------------------------------------------
-    def add_record(self, episode: int, time: int, kin: np.ndarray, front: np.ndarray, opposite: np.ndarray,
-                   alive: np.ndarray) -> int:
-        """Store the state after a reset or a step; returns its index."""
+    def add(self, episode: int, tr: Transition) -> int:
+        """Store the state ``tr`` (after a reset or a step) of episode ``episode``; returns its index."""
         j = self.pos
-        self.kin[j], self.alive[j], self.time[j], self.episode[j] = kin, alive, time, episode
-        self.nbr[j, :, 0], self.nbr[j, :, 1] = front, opposite
+        self.kin[j], self.alive[j], self.time[j], self.episode[j] = tr.frame, tr.alive, tr.t, episode
+        self.nbr[j, :, 0], self.nbr[j, :, 1] = tr.front, tr.opposite
         self.actions[j], self.reward[j], self.done[j] = 0, 0.0, False
         self._has_next[j] = False
         prev = (j - 1) % self.capacity
@@ -99,8 +94,8 @@ class ReplayBuffer:
         """Complete transitions available for sampling."""
         return int(np.count_nonzero(self._has_next[: self.size]))
 
-    def _windows(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(B, T, N, 4) kinematic windows ending at records ``idx`` and their (B, T) validity."""
+    def _windows(self, idx: np.ndarray) -> np.ndarray:
+        """``(B, N, T, F)`` kinematic windows ending at records ``idx``; zeros where no record exists."""
         t_len = self.window + 1
         back = (idx[:, None] - np.arange(t_len)[None, :]) % self.capacity       # (B, T) d records back
         offset = self.time[idx][:, None] - self.time[back]                       # (B, T) steps back in time
@@ -108,17 +103,15 @@ class ReplayBuffer:
         # A record d back may be older than the one written at idx - d + 1 only within one episode;
         # also reject records written after idx (ring wrap): their time would be larger (offset < 0).
         rows = np.where(ok, t_len - 1 - offset, 0)                               # (B, T) target row
-        kin = np.zeros((len(idx), t_len, self.n, 4), np.float32)
-        valid = np.zeros((len(idx), t_len), bool)
+        kin = np.zeros((len(idx), self.n, t_len, N_FEATURES), np.float32)        # (B, N, T, F)
         bi = np.broadcast_to(np.arange(len(idx))[:, None], back.shape)
-        kin[bi[ok], rows[ok]] = self.kin[back[ok]]
-        valid[bi[ok], rows[ok]] = True
-        return kin, valid
+        kin[bi[ok], :, rows[ok]] = self.kin[back[ok]]                            # (M, N, F) frames
+        return kin
 
     def observations(self, idx: np.ndarray) -> np.ndarray:
         """(B, N, obs_dim) information states of records ``idx``, exactly as the env produced them."""
-        kin, valid = self._windows(idx)
-        return build_observations(kin, valid, self.nbr[idx, :, 0].astype(np.int64), self.nbr[idx, :, 1].astype(np.int64))
+        nbr = self.nbr[idx].astype(np.int64)                                     # (B, N, 2)
+        return information_states(self._windows(idx), nbr[..., 0], nbr[..., 1])
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """``batch_size`` transitions drawn uniformly with replacement."""
@@ -140,14 +133,16 @@ class ReplayBuffer:
     def save(self, path: Path | str) -> None:
         """Write the buffer to ``path`` (an ``.npz``); use :func:`pamerge.train.atomic_write` for atomicity."""
         used = slice(0, self.size)
-        np.savez(path, capacity=self.capacity, n=self.n, window=self.window, pos=self.pos, size=self.size,
+        np.savez(path, capacity=self.capacity, n=self.n, window=self.window, n_actions=self.n_actions,
+                 pos=self.pos, size=self.size,
                  has_next=self._has_next[used], **{k: getattr(self, k)[used] for k in self.FIELDS})
 
     @classmethod
     def load(cls, path: Path | str) -> "ReplayBuffer":
         """Inverse of :meth:`save`."""
         with np.load(path, allow_pickle=False) as z:
-            buf = cls(int(z["capacity"]), int(z["n"]), int(z["window"]))
+            n_actions = int(z["n_actions"]) if "n_actions" in z.files else len(ACCELERATIONS)
+            buf = cls(int(z["capacity"]), int(z["n"]), int(z["window"]), n_actions)
             size = int(z["size"])
             for k in cls.FIELDS:
                 getattr(buf, k)[:size] = z[k]

@@ -8,8 +8,9 @@ A run folder holds ``config.json`` (the full preset, algorithm, seed, backend), 
 per episode), ``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically) and,
 at the end, ``policy.pt`` (weights only, for evaluation and recording).
 
-Episode scenario seeds are drawn from ``[0, TRAIN_SEED_LIMIT)``; evaluation uses seeds above it, so it
-never sees a training scenario.
+Episodes run through :func:`pamerge.runner.rollout`; the env decides when an episode ends and whether
+it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_seed`, in
+``[0, TRAIN_SEED_LIMIT)``; evaluation uses seeds above it, so it never sees a training scenario.
 """
 
 from __future__ import annotations
@@ -24,28 +25,23 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pamerge.checkpoint import ALGOS, CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from pamerge.algorithms import get_algorithm
+from pamerge.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.metrics import METRIC_NAMES
-from pamerge.qmix import QMixLearner, epsilon, epsilon_greedy, target_update_due
+from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, target_update_due
 from pamerge.replay import ReplayBuffer
+from pamerge.runner import rollout
+from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed
 
 __all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
-
-TRAIN_SEED_LIMIT = 1_000_000_000
-"""Training scenarios use seeds below this; held-out evaluation seeds start here."""
 
 CSV_COLUMNS = ("episode", "episode_seed", *METRIC_NAMES, "epsilon", "loss", "updates", "wall_time")
 
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
-
-
-def episode_seed(run_seed: int, episode: int) -> int:
-    """The scenario seed of training episode ``episode`` of run ``run_seed`` (in ``[0, TRAIN_SEED_LIMIT)``)."""
-    return int(np.random.SeedSequence([run_seed, episode]).generate_state(1)[0]) % TRAIN_SEED_LIMIT
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -71,10 +67,8 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     ``resume=True`` continues the run in ``out`` from its last checkpoint: the continuation is the one an
     uninterrupted run would have produced. Raises :class:`TrainingDiverged` on a NaN loss.
     """
-    if algo not in ALGOS:
-        raise ValueError(f"algo = {algo!r} is invalid: choose one of {list(ALGOS)}")
-    if not isinstance(seed, int) or not 0 <= seed < 2**31:
-        raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
+    algorithm = get_algorithm(algo)
+    seed = check_seed(seed)
     out = Path(out)
     sc, tc = preset.scenario, preset.train
     total = episodes if episodes is not None else tc.episodes
@@ -84,8 +78,8 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)                  # exploration and replay sampling
-    learner = QMixLearner(sc, preset.model, tc, attention=algo == "pa-qmix")
-    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window)
+    learner = QMixLearner(sc, preset.model, tc, attention=algorithm.attention)
+    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
     start, total_steps, rows = 0, 0, []
     ckpt_path = out / "checkpoint.pt"
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
@@ -106,6 +100,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
     env = MergeEnv(sc, preset.reward, backend, seed=seed)
+    actor = EpsilonGreedyActor(learner, rng)
     t_start = time.perf_counter()
 
     def checkpoint(next_episode: int) -> None:
@@ -132,19 +127,16 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     try:
         for ep in bar:
             # -- one episode ------------------------------------------------------------------------
-            eps = epsilon(ep, tc)
+            eps = actor.epsilon = epsilon(ep, tc)
             ep_seed = episode_seed(seed, ep)
-            env.reset(seed=ep_seed)
-            j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
             losses: list[float] = []
-            while env.agents:
-                acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, eps, rng)   # (N,)
-                _, rewards, _, _, _ = env.step(env.actions_from_slots(acts))
-                reward = next(iter(rewards.values()))
-                # Terminal (no bootstrap): a collision, or every vehicle gone before the time limit.
-                done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < sc.max_steps)
-                replay.set_outcome(j, np.maximum(acts, 0), reward, done)
-                j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
+            j = -1
+            for step in rollout(env, actor, ep_seed):
+                if j < 0:
+                    j = replay.add(ep, step.state)
+                # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
+                replay.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
+                j = replay.add(ep, step.next)
                 total_steps += 1
                 # -- learn ------------------------------------------------------------------------
                 if total_steps % tc.update_every == 0 and replay.n_transitions >= max(tc.learning_starts, 1):

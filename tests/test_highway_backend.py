@@ -138,18 +138,21 @@ def test_merge_env_neighbours_on_hand_built_situation(spec: Spec) -> None:
     env = MergeEnv(cfg, backend="highway")
     try:
         env.reset(seed=0, options={"vehicles": vehicles})
+        frames = []                                          # (N, 4) newest kinematics after each step
         while env.t < 80:
             _, _, _, _, infos = env.step({a: KEEP for a in env.agents})
+            frames.append(env.last_transition.frame)
         links = {a: (i["front"], i["opposite"]) for a, i in infos.items()}
         assert links == {"veh00": (None, None),            # past the merge, nobody ahead
                          "veh01": ("veh00", "veh02"),      # merge road: ahead through the merge; lane 0
                          "veh02": ("veh00", "veh01"),      # lane 0: the merged vehicle ahead; merge road
                          "veh03": (None, None)}            # lane 1: alone, no opposite
-        obs = env.obs_array[1]                               # S_1 = [own, F (veh00's history), O (veh02's)]
+        obs = env.last_transition.obs[1]                               # S_1 = [own, F (veh00's history), O (veh02's)]
         w1 = cfg.window + 1
-        np.testing.assert_allclose(obs[:4], [env.snapshot.x[1], env.snapshot.y[1], 10.0, 0.0], rtol=1e-6)
-        np.testing.assert_allclose(obs[4:8], env.history.data[0, 0], rtol=1e-6)
-        np.testing.assert_allclose(obs[4 + 4 * w1:8 + 4 * w1], env.history.data[2, 0], rtol=1e-6)
+        snap = env.last_transition.snapshot
+        np.testing.assert_allclose(obs[:4], [snap.x[1], snap.y[1], 10.0, 0.0], rtol=1e-6)
+        np.testing.assert_allclose(obs[4:8], frames[-w1][0], rtol=1e-6)                 # oldest row of F: w steps ago
+        np.testing.assert_allclose(obs[4 + 4 * w1:8 + 4 * w1], frames[-w1][2], rtol=1e-6)
     finally:
         env.close()
 

@@ -128,7 +128,7 @@ def test_information_state_layout_w9(make_snapshot: Callable[..., Snapshot]) -> 
     w, steps = 9, 15
     hist, snap = _filled_history(make_snapshot, w, steps, appears={2: steps - 4})  # slot 2 exists 4 steps
     front, opposite = np.array([1, NONE, 0]), np.array([2, NONE, NONE])
-    obs = information_states(snap, hist, front, opposite)
+    obs = information_states(hist.data, front, opposite)
     assert obs.shape == (3, 84) and obs.dtype == np.float32
 
     t_now = steps - 1
@@ -146,9 +146,8 @@ def test_information_state_layout_w9(make_snapshot: Callable[..., Snapshot]) -> 
 
 
 def test_information_state_small_window_and_absent_rows(make_snapshot: Callable[..., Snapshot]) -> None:
-    hist, snap = _filled_history(make_snapshot, 0, 3, appears={})
-    snap.present[1] = False
-    obs = information_states(snap, hist, np.array([2, 0, NONE]), np.array([NONE, NONE, 1]))
+    hist, snap = _filled_history(make_snapshot, 0, 3, appears={1: 99})   # slot 1 never in the network
+    obs = information_states(hist.data, np.array([2, NONE, NONE]), np.array([NONE, NONE, 1]))
     assert obs.shape == (3, 12)
     np.testing.assert_allclose(obs[0], np.r_[_kin(0, 2), _kin(2, 2), np.zeros(4)], rtol=1e-6)
     assert (obs[1] == 0).all()  # an absent slot's whole state is zero
@@ -180,11 +179,11 @@ def test_neighbours_and_history_in_sumo(spec: Callable[..., VehicleSpec]) -> Non
         own0, own1, before, after, checked = [], [], 0, 0, 0
         while env.t < 130:
             _, _, _, _, infos = env.step({a: 4 for a in env.agents})  # 4: 0 m/s^2, keep the speed
-            own0.append(env.obs_array[0, :4].copy())
-            own1.append(env.obs_array[1, :4].copy())
+            own0.append(env.last_transition.obs[0, :4].copy())
+            own1.append(env.last_transition.obs[1, :4].copy())
             links = {a: (i["front"], i["opposite"]) for a, i in infos.items()}
             assert links["veh02"] == (None, None)
-            if env.snapshot.s[1] < cfg.merge_position:
+            if env.last_transition.snapshot.s[1] < cfg.merge_position:
                 before += 1
                 assert links["veh00"] == (None, "veh01") and links["veh01"] == (None, "veh00")
                 if "veh03" in links:
@@ -194,9 +193,9 @@ def test_neighbours_and_history_in_sumo(spec: Callable[..., VehicleSpec]) -> Non
                     hist = np.zeros((10, 4), np.float32)
                     rows = np.array(own0[-10:])
                     hist[10 - len(rows):] = rows
-                    np.testing.assert_array_equal(env.obs_array[3, 4:44].reshape(10, 4), hist)
+                    np.testing.assert_array_equal(env.last_transition.obs[3, 4:44].reshape(10, 4), hist)
                     # veh00's O block is veh01's own last 10 states.
-                    np.testing.assert_array_equal(env.obs_array[0, 44:].reshape(10, 4)[-len(own1[-10:]):],
+                    np.testing.assert_array_equal(env.last_transition.obs[0, 44:].reshape(10, 4)[-len(own1[-10:]):],
                                                   np.array(own1[-10:]))
             else:
                 after += 1
@@ -204,6 +203,6 @@ def test_neighbours_and_history_in_sumo(spec: Callable[..., VehicleSpec]) -> Non
                 assert links["veh03"] == ("veh00", None)
         assert before > 50 and after > 10 and checked > 50
         assert env.state().shape == (4 * 84,)
-        np.testing.assert_array_equal(env.state().reshape(4, 84), env.obs_array)
+        np.testing.assert_array_equal(env.state().reshape(4, 84), env.last_transition.obs)
     finally:
         env.close()

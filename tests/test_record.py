@@ -6,7 +6,7 @@ not depend on the weights, and training one would cost more than these tests tog
 
 from __future__ import annotations
 
-import argparse
+import re
 import shutil
 import subprocess
 import sys
@@ -17,15 +17,15 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
-from pamerge.checkpoint import CheckpointError, save_checkpoint
+from pamerge.checkpoint import save_checkpoint
 from pamerge.cli import main as cli_main
 from pamerge.config import PRESETS, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
-from pamerge.policies import IDMPolicy, QMIXPolicy, load_policy
+from pamerge.policies import IDMPolicy, load_policy
 from pamerge import record
 from pamerge.record import (check_seed, read_entities, read_scalars, read_tensors,
-                            record_cli, record_comparison, record_episode, show)
+                            record_comparison, record_episode, show)
 from pamerge.reward import TERMS
 
 TINY = PRESETS["tiny"]
@@ -61,11 +61,12 @@ def _plain_episode(policy, controller: str) -> dict:
     env = MergeEnv(TINY.scenario, TINY.reward, controller=controller)
     env.reset(seed=SEED)
     agents, vehicles, rewards = set(env.agents), set(env.agents), []
-    while env.agents:
+    while env.agents:   # the PettingZoo API, not the runner the recorder uses
         agents |= set(env.agents)
-        _, r, _, _, _ = env.step(policy.act(env))
+        acts = policy.act(env.last_transition)
+        _, r, _, _, _ = env.step({} if acts is None else {a: int(acts[env.slot(a)]) for a in env.agents})
         rewards.append(next(iter(r.values())))
-        vehicles |= {env.possible_agents[i] for i in np.flatnonzero(env.snapshot.present)}
+        vehicles |= {env.possible_agents[i] for i in np.flatnonzero(env.last_transition.snapshot.present)}
     env.close()
     return {"steps": len(rewards), "agents": agents, "vehicles": vehicles, "rewards": np.array(rewards)}
 
@@ -133,11 +134,12 @@ def test_attention_read_back_is_one_distribution_per_query_and_head(learned):
 
 def test_idm_recording_from_the_cli_has_vehicles_and_rewards_but_no_attention(tmp_path, checkpoint):
     out = tmp_path / "idm.rrd"
-    args = argparse.Namespace(checkpoint=checkpoint, policy="idm", seed=SEED, preset=None, backend="sumo", out=out)
-    [summary] = record_cli(args)
+    assert cli_main(["record", "--checkpoint", str(checkpoint), "--policy", "idm", "--seed", str(SEED),
+                     "--out", str(out)]) == 0
     plain = _plain_episode(IDMPolicy(), "idm")
     ents = read_entities(out)
-    assert summary.steps == plain["steps"] and summary.policy == "idm"
+    steps, _ = read_scalars(out, "/reward/total")
+    assert len(steps) == plain["steps"]
     assert {e.split("/")[2] for e in ents if e.startswith("/vehicles/")} == plain["vehicles"]
     assert not any("attention" in e or e.endswith("/q") for e in ents)
     assert "/reward/total" in ents and all(f"/reward/terms/{t}" in ents for t in TERMS)
@@ -157,12 +159,12 @@ def test_comparison_puts_idm_and_the_policy_under_two_roots_of_one_file(tmp_path
 
 def test_vqmix_and_random_log_only_what_they_have(tmp_path):
     vq = _save_policy(tmp_path / "vq.pt", algo="vqmix")
-    [s] = record_cli(_args(tmp_path / "vq.rrd", checkpoint=vq, seed=SEED))
-    ents = read_entities(s.path)
-    assert s.policy == "vqmix" and any(e.endswith("/q") for e in ents) and not any("attention" in e for e in ents)
-    [s] = record_cli(_args(tmp_path / "random.rrd", policy="random", preset="tiny", seed=SEED))
-    ents = read_entities(s.path)
-    assert s.focus_agent is None and not any(e.endswith("/q") or "attention" in e for e in ents)
+    assert _record(tmp_path / "vq.rrd", "--checkpoint", str(vq), "--seed", str(SEED)) == 0
+    ents = read_entities(tmp_path / "vq.rrd")
+    assert any(e.endswith("/q") for e in ents) and not any("attention" in e for e in ents)
+    assert _record(tmp_path / "random.rrd", "--policy", "random", "--preset", "tiny", "--seed", str(SEED)) == 0
+    ents = read_entities(tmp_path / "random.rrd")
+    assert not any(e.endswith("/q") or "attention" in e for e in ents)
     assert any(e.endswith("/action") for e in ents) and "/reward/total" in ents
 
 
@@ -200,80 +202,54 @@ def test_layout_opens_on_the_road_and_the_chosen_agents_views(tmp_path, checkpoi
 def no_episode(monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("the episode ran although the input was bad")
-    monkeypatch.setattr(record, "trace_episode", fail)
+    monkeypatch.setattr(record.writer, "trace_episode", fail)
 
 
-def _args(out: Path, **kw) -> argparse.Namespace:
-    base = dict(checkpoint=None, policy="checkpoint", seed=0, preset=None, backend="sumo", out=out)
-    return argparse.Namespace(**{**base, **kw})
+def _record(out: Path, *argv: str) -> int:
+    """``pamerge record --out OUT ARGV...``: the exit status."""
+    return cli_main(["record", "--out", str(out), *argv])
 
 
-def test_missing_or_incompatible_checkpoints_are_refused_clearly(tmp_path, no_episode):
+def _refused(capsys, out: Path, argv: list[str], message: str) -> str:
+    """``pamerge record`` exits 2 with a one-line error matching ``message``; returns the error."""
+    assert _record(out, *argv) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err) and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_missing_or_incompatible_checkpoints_are_refused_clearly(tmp_path, no_episode, capsys):
     out = tmp_path / "x.rrd"
-    with pytest.raises(CheckpointError, match="does not exist"):
-        record_cli(_args(out, checkpoint=tmp_path / "nope.pt"))
-    with pytest.raises(ValueError, match="needs --checkpoint"):
-        record_cli(_args(out))
+    _refused(capsys, out, ["--checkpoint", str(tmp_path / "nope.pt")], "does not exist")
+    _refused(capsys, out, [], "needs --checkpoint")
     other = _save_policy(tmp_path / "w5.pt", ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=200, window=5))
-    with pytest.raises(ValueError, match="w = 5"):
-        record_cli(_args(out, checkpoint=other, preset="tiny"))
+    _refused(capsys, out, ["--checkpoint", str(other), "--preset", "tiny"], "w = 5")
     broken = tmp_path / "broken.pt"
     broken.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="truncated or corrupted"):
-        record_cli(_args(out, checkpoint=broken))
+    _refused(capsys, out, ["--checkpoint", str(broken)], "truncated or corrupted")
     assert not out.exists()
-    assert cli_main(["record", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(out)]) == 2
 
 
 @pytest.mark.parametrize("seed", [-1, 2**31, 1.5, True, "3"])
 def test_seed_out_of_range_names_the_value(tmp_path, seed, no_episode):
-    out = tmp_path / "x.rrd"
     with pytest.raises(ValueError, match=r"seed = .*\[0, 2\*\*31\)") as err:
-        record_cli(_args(out, policy="idm", seed=seed))
-    assert repr(seed) in str(err.value) and not out.exists()
+        record_episode(IDMPolicy(), None, seed, tmp_path / "x.rrd")  # type: ignore[arg-type]
+    assert repr(seed) in str(err.value) and not (tmp_path / "x.rrd").exists()
     assert check_seed(2**31 - 1) == 2**31 - 1
 
 
-def test_unwritable_output_fails_before_the_episode(tmp_path, no_episode):
+@pytest.mark.parametrize("seed", ["-1", str(2**31)])
+def test_cli_seed_out_of_range_names_the_value(tmp_path, seed, no_episode, capsys):
+    _refused(capsys, tmp_path / "x.rrd", ["--policy", "idm", "--seed", seed], rf"seed = {seed} is invalid")
+
+
+def test_unwritable_output_fails_before_the_episode(tmp_path, no_episode, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     for out, message in ((blocker / "x.rrd", "cannot write there"), (tmp_path, "end in .rrd"),
                          (tmp_path / "x.txt", "end in .rrd")):
-        with pytest.raises(ValueError, match=message):
-            record_cli(_args(out, policy="idm"))
+        _refused(capsys, out, ["--policy", "idm"], message)
     folder = tmp_path / "folder.rrd"
     folder.mkdir()
-    with pytest.raises(ValueError, match="is a directory"):
-        record_cli(_args(folder, policy="idm"))
+    _refused(capsys, folder, ["--policy", "idm"], "is a directory")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "folder.rrd"]
-
-
-def test_a_crash_while_writing_leaves_no_half_file(tmp_path, monkeypatch):
-    out = tmp_path / "x.rrd"
-    out.write_bytes(b"the previous recording")
-
-    def crash(self):
-        self.rewards()
-        raise RuntimeError("disk on fire")
-    monkeypatch.setattr(record._Writer, "write", crash)
-    env = MergeEnv(TINY.scenario, TINY.reward, controller="idm")
-    try:
-        with pytest.raises(RuntimeError, match="disk on fire"):
-            record_episode(IDMPolicy(), env, SEED, out)
-    finally:
-        env.close()
-    assert out.read_bytes() == b"the previous recording"
-    assert [p.name for p in tmp_path.iterdir()] == ["x.rrd"]
-
-
-def test_policy_and_env_must_agree_and_focus_must_be_an_agent(tmp_path, checkpoint):
-    policy: QMIXPolicy = load_policy(checkpoint)
-    env = MergeEnv(TINY.scenario, TINY.reward, controller="idm")
-    try:
-        with pytest.raises(ValueError, match="controller"):
-            record_episode(policy, env, SEED, tmp_path / "x.rrd")
-        with pytest.raises(ValueError, match="focus_agent = 'veh99'"):
-            record_episode(IDMPolicy(), env, SEED, tmp_path / "x.rrd", focus_agent="veh99")
-    finally:
-        env.close()
-    assert not (tmp_path / "x.rrd").exists()

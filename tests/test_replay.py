@@ -5,26 +5,27 @@ import pytest
 
 from pamerge.config import PRESETS, ScenarioConfig
 from pamerge.env import MergeEnv
+from pamerge.policies import RandomPolicy
 from pamerge.replay import ReplayBuffer
+from pamerge.runner import rollout
+from pamerge.scenario import VehicleSpec
 
 
 def _fill(env: MergeEnv, buf: ReplayBuffer, episodes: int, seed: int = 0):
     """Random-policy episodes into ``buf``; returns [(record index, obs, alive, actions, reward, done)]."""
-    rng = np.random.default_rng(seed)
+    policy = RandomPolicy(seed, env.scenario.n_actions)
     seen = []
     for ep in range(episodes):
-        env.reset(seed=100 + ep)
-        j = buf.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
-        while env.agents:
-            obs, alive = env.obs_array.copy(), env.alive.copy()
-            acts = np.where(alive, rng.integers(0, 9, size=len(alive)), 0)
-            _, rew, *_ = env.step(env.actions_from_slots(acts))
-            r = next(iter(rew.values()))
-            done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < env.scenario.max_steps)
-            buf.set_outcome(j, acts, r, done)
-            seen.append((j, obs, alive, acts, r, done))
-            j = buf.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
-        seen.append((j, env.obs_array.copy(), env.alive.copy(), None, None, None))
+        j = -1
+        for step in rollout(env, policy, 100 + ep):
+            if j < 0:
+                j = buf.add(ep, step.state)
+            acts = np.maximum(step.actions, 0)
+            buf.set_outcome(j, acts, step.next.reward, step.next.terminated)
+            seen.append((j, step.state.obs.copy(), step.state.alive.copy(), acts, step.next.reward,
+                         step.next.terminated))
+            j = buf.add(ep, step.next)
+        seen.append((j, step.next.obs.copy(), step.next.alive.copy(), None, None, None))
     return seen
 
 
@@ -94,3 +95,29 @@ def test_paper_capacity_fits_in_1_5_gb():
 def test_empty_sample_is_a_clear_error():
     with pytest.raises(ValueError, match="no complete transition"):
         ReplayBuffer(10, 2, 9).sample(4, np.random.default_rng(0))
+
+
+def test_slots_of_200_vehicles_do_not_wrap():
+    """N = 200 needs slot numbers up to 199: stored as int16, read back unchanged (int8 would wrap
+    150 to -106). Slots 150-152 drive (150 ahead of 151 on lane 0, 152 on the ramp); the rest depart
+    after the episode ends."""
+    sc = ScenarioConfig(n_vehicles=200, depart_max=5.0, max_steps=60)
+    buf = ReplayBuffer(100, sc.n_vehicles, sc.window, sc.n_actions)
+    assert buf.nbr.dtype == np.int16 and buf.actions.dtype == np.int8
+    early = {150: ("HW", 0.0), 151: ("HW", 1.5), 152: ("M", 0.0)}
+    vehicles = [VehicleSpec(i, early.get(i, ("HW", 0))[0], 0, early.get(i, ("", 100.0))[1], 10.0, sc.vehicle_length)
+                for i in range(sc.n_vehicles)]
+    env = MergeEnv(sc, seed=0)
+    try:
+        j, seen = -1, []
+        for step in rollout(env, RandomPolicy(0, sc.n_actions), 7, options={"vehicles": vehicles}):
+            if j < 0:
+                j = buf.add(0, step.state)
+            buf.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
+            seen.append((j, step.state.obs.copy()))
+            j = buf.add(0, step.next)
+    finally:
+        env.close()
+    idx = np.array([k for k, _ in seen])
+    assert buf.nbr[idx, 151, 0].max() == 150                # veh151 followed veh150: a slot past int8's range
+    np.testing.assert_array_equal(buf.observations(idx), np.stack([o for _, o in seen]))

@@ -92,7 +92,7 @@ def test_env_reward_is_the_sum_of_its_reported_terms() -> None:
                 assert set(info["terms"]) == set(TERMS)
                 assert total_reward(info["terms"]) == pytest.approx(r, rel=1e-12, abs=1e-12)
             if steps == 20:  # a plain step (no empty-network fast-forward): recompute from the snapshot
-                again = reward_terms(env.snapshot, np.ones(env.scenario.n_vehicles, bool), env.scenario, env.weights)
+                again = reward_terms(env.last_transition.snapshot, np.ones(env.scenario.n_vehicles, bool), env.scenario, env.weights)
                 assert again == pytest.approx(next(iter(infos.values()))["terms"])
             returned += r
             steps += 1

@@ -21,15 +21,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pamerge.config import ModelConfig
-from pamerge.nn.attention import N_FEATURES, PartialAttentionEncoder
+from pamerge.config import N_FEATURES, ModelConfig, obs_dim_for
+from pamerge.nn.attention import PartialAttentionEncoder
 
 __all__ = ["obs_dim_for", "split_information_state", "AgentQNetwork"]
-
-
-def obs_dim_for(window: int) -> int:
-    """Length of ``S_i(t)`` for window ``w``: ``4 + 8 (w + 1)``."""
-    return N_FEATURES + 2 * N_FEATURES * (window + 1)
 
 
 def split_information_state(obs: Tensor, window: int) -> tuple[Tensor, Tensor, Tensor]:

@@ -22,6 +22,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from pamerge.config import N_FEATURES  # kinematic features per time step: (x, y, v, a)
+
 __all__ = [
     "softmax_last",
     "scaled_dot_product_attention",
@@ -29,9 +31,6 @@ __all__ = [
     "MultiHeadAttention",
     "PartialAttentionEncoder",
 ]
-
-#: Kinematic features per time step: (x, y, v, a).
-N_FEATURES = 4
 
 
 def softmax_last(x: Tensor) -> Tensor:
