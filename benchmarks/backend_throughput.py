@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pamerge.benchtools import table
 from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv, make_simulator
 from pamerge.scenario import sample_vehicles
@@ -120,13 +121,11 @@ def bench_env(backend: str, cfg: ScenarioConfig, seed: int, steps: int, jitter: 
 def format_table(results: Sequence[Result]) -> str:
     """The results as a fixed-width text table, with each row's speed relative to SUMO's same loop."""
     sumo = {r.loop: r.steps_per_s for r in results if r.backend == "sumo"}
-    lines = [f"{'loop':<18} {'backend':<8} {'steps':>6} {'steps/s':>9} {'us/step':>8} {'veh':>5} "
-             f"{'crashes':>7} {'vs sumo':>8}"]
-    for r in results:
-        rel = r.steps_per_s / sumo[r.loop] if r.loop in sumo else float("nan")
-        lines.append(f"{r.loop:<18} {r.backend:<8} {r.steps:>6} {r.steps_per_s:>9.0f} {1e6 / r.steps_per_s:>8.0f} "
-                     f"{r.vehicles:>5.1f} {r.collisions:>7} {rel:>7.2f}x")
-    return "\n".join(lines)
+    columns = [("loop", "<18"), ("backend", "<8"), ("steps", ">6d"), ("steps/s", ">9.0f"), ("us/step", ">8.0f"),
+               ("veh", ">5.1f"), ("crashes", ">7d"), ("vs sumo", ">8")]
+    return table(columns, [(r.loop, r.backend, r.steps, r.steps_per_s, 1e6 / r.steps_per_s, r.vehicles, r.collisions,
+                            f"{r.steps_per_s / sumo[r.loop]:.2f}x" if r.loop in sumo else "-") for r in results],
+                 rule=False)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

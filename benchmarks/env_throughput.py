@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pamerge.benchtools import peak_rss_mib, table
 from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.scenario import sample_vehicles
@@ -82,10 +83,6 @@ class Result:
     @property
     def mean_present(self) -> float:
         return self.vehicle_steps / self.steps
-
-
-def _peak_rss_mib(who: int = resource.RUSAGE_SELF) -> float:
-    return resource.getrusage(who).ru_maxrss / 1024.0  # Linux reports KiB
 
 
 def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
@@ -126,7 +123,7 @@ def bench_bare(cfg: ScenarioConfig, steps: int, seed: int, min_present: int, con
             if timed >= steps or (not pos and api.simulation.getMinExpectedNumber() == 0):
                 break
     sim.close()
-    return Result(f"bare {connection}", timed, seconds, cpu, vehicle_steps, episodes, _peak_rss_mib())
+    return Result(f"bare {connection}", timed, seconds, cpu, vehicle_steps, episodes, peak_rss_mib())
 
 
 def bench_env(cfg: ScenarioConfig, steps: int, seed: int, min_present: int, connection: str,
@@ -158,17 +155,14 @@ def bench_env(cfg: ScenarioConfig, steps: int, seed: int, min_present: int, conn
     else:
         wrap(loop)
     env.close()
-    return Result(f"MergeEnv {connection}", timed, seconds, cpu, vehicle_steps, episodes, _peak_rss_mib())
+    return Result(f"MergeEnv {connection}", timed, seconds, cpu, vehicle_steps, episodes, peak_rss_mib())
 
 
 def _table(rows: Sequence[Result]) -> str:
-    head = (f"{'loop':<18} {'steps':>6} {'episodes':>8} {'mean present':>12} {'steps/s':>9} {'us/step':>9} "
-            f"{'CPU us/step':>11} {'peak RSS MiB':>12}")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(f"{r.name:<18} {r.steps:>6d} {r.episodes:>8d} {r.mean_present:>12.1f} {r.steps_per_s:>9.0f} "
-                     f"{1e6 / r.steps_per_s:>9.1f} {r.cpu_us_per_step:>11.1f} {r.peak_rss_mib:>12.1f}")
-    return "\n".join(lines)
+    columns = [("loop", "<18"), ("steps", ">6d"), ("episodes", ">8d"), ("mean present", ">12.1f"),
+               ("steps/s", ">9.0f"), ("us/step", ">9.1f"), ("CPU us/step", ">11.1f"), ("peak RSS MiB", ">12.1f")]
+    return table(columns, [(r.name, r.steps, r.episodes, r.mean_present, r.steps_per_s, 1e6 / r.steps_per_s,
+                            r.cpu_us_per_step, r.peak_rss_mib) for r in rows])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -227,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.skip_traci:
         print(f"libsumo / traci, MergeEnv         : {ratio('env libsumo', 'env traci'):6.2f}x")
         print(f"libsumo / traci, bare loop        : {ratio('bare libsumo', 'bare traci'):6.2f}x")
-        print(f"SUMO subprocesses (TraCI) peak RSS: {_peak_rss_mib(resource.RUSAGE_CHILDREN):6.1f} MiB")
+        print(f"SUMO subprocesses (TraCI) peak RSS: {peak_rss_mib(resource.RUSAGE_CHILDREN):6.1f} MiB")
     verdict = "met" if env_lib.steps_per_s >= 2000 else "NOT met"
     print(f"target MergeEnv libsumo >= 2000 steps/s with {env_lib.mean_present:.0f} agents: {verdict}")
     if not args.skip_traci:

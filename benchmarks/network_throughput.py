@@ -23,6 +23,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from pamerge.benchtools import table
 from pamerge.config import PRESETS
 from pamerge.nn import AgentQNetwork, QMixer
 
@@ -107,11 +108,10 @@ def bench_networks(batch: int, n_agents: int, window: int, repeats: int, preset:
 
 def format_table(results: Sequence[Result], reference: Result) -> str:
     """The results as a fixed-width text table, rates also as a fraction of the matmul reference."""
-    lines = [f"{'what':<36} {'median ms':>10} {'MFLOP':>9} {'GFLOP/s':>8} {'% matmul':>9}"]
-    for r in [*results, reference]:
-        lines.append(f"{r.name:<36} {1e3 * r.seconds:>10.3f} {r.flops / 1e6:>9.1f} {r.gflops_per_s:>8.2f} "
-                     f"{100 * r.gflops_per_s / reference.gflops_per_s:>8.1f}%")
-    return "\n".join(lines)
+    columns = [("what", "<36"), ("median ms", ">10.3f"), ("MFLOP", ">9.1f"), ("GFLOP/s", ">8.2f"), ("% matmul", ">9")]
+    return table(columns, [(r.name, 1e3 * r.seconds, r.flops / 1e6, r.gflops_per_s,
+                            f"{100 * r.gflops_per_s / reference.gflops_per_s:.1f}%") for r in [*results, reference]],
+                 rule=False)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

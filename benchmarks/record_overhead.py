@@ -29,14 +29,14 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from pamerge.benchtools import best_of, table
 from pamerge.config import PRESETS, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
@@ -88,21 +88,13 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
                           max_steps=args.max_steps, window=base.window)
 
 
-def _timed(name: str, run: Callable[[], tuple[int, int]]) -> Timing:
-    start, start_cpu = time.perf_counter(), time.process_time()
-    steps, size = run()
-    return Timing(name, steps, time.perf_counter() - start, time.process_time() - start_cpu, size)
-
-
 def _table(rows: Sequence[Timing]) -> str:
     base = rows[0]
-    head = f"{'loop':<10} {'steps':>6} {'s':>7} {'ms/step':>8} {'CPU ms/step':>11} {'x episode':>9} {'file MB':>8} {'kB/step':>8}"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        size = f"{r.bytes / 1e6:>8.2f} {r.bytes / 1e3 / r.steps:>8.1f}" if r.bytes else f"{'-':>8} {'-':>8}"
-        lines.append(f"{r.name:<10} {r.steps:>6d} {r.seconds:>7.2f} {1e3 * r.seconds / r.steps:>8.2f} "
-                     f"{1e3 * r.cpu_seconds / r.steps:>11.2f} {r.seconds / base.seconds:>9.2f} {size}")
-    return "\n".join(lines)
+    columns = [("loop", "<10"), ("steps", ">6d"), ("s", ">7.2f"), ("ms/step", ">8.2f"), ("CPU ms/step", ">11.2f"),
+               ("x episode", ">9.2f"), ("file MB", ">8.2f"), ("kB/step", ">8.1f")]
+    return table(columns, [(r.name, r.steps, r.seconds, 1e3 * r.seconds / r.steps, 1e3 * r.cpu_seconds / r.steps,
+                            r.seconds / base.seconds, r.bytes / 1e6 if r.bytes else "-",
+                            r.bytes / 1e3 / r.steps if r.bytes else "-") for r in rows])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -149,12 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"({'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'fresh paper-size network'}), "
           f"act = {args.act}; backend {args.backend}; torch threads {args.threads}; {args.repeats} repeats")
     loops = {"episode": episode, "trace": trace, "recording": recording}
-    best: dict[str, Timing] = {}
-    for _ in range(args.repeats):
-        for name, run in loops.items():
-            t = _timed(name, run)
-            if name not in best or t.seconds < best[name].seconds:
-                best[name] = t
+    best = {name: Timing(name, t.value[0], t.seconds, t.cpu_seconds, t.value[1])
+            for name, t in best_of(loops, args.repeats).items()}
     env.close()
     out.unlink(missing_ok=True)
     out_dir.rmdir()

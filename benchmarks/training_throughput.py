@@ -12,13 +12,13 @@ Steps per episode are measured from the run's own episodes (capped by max_steps)
 from __future__ import annotations
 
 import argparse
-import resource
 import time
 
 import numpy as np
 import torch
 
 from pamerge.algorithms import ALGOS, get_algorithm
+from pamerge.benchtools import peak_rss_mib
 from pamerge.config import get_preset
 from pamerge.env import MergeEnv
 from pamerge.qmix import EpsilonGreedyActor, QMixLearner
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     env_rate, upd_rate = steps / act_s, a.updates / upd_s
     ep_len = float(np.mean(ep_lengths)) if ep_lengths else float(sc.max_steps)
     per_episode = ep_len / env_rate + (ep_len / tc.update_every) / upd_rate
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_mib()
     print(f"preset {a.preset}, {a.algo}, N = {sc.n_vehicles}, batch {tc.batch_size}, update every "
           f"{tc.update_every} steps, torch threads {a.threads}")
     print(f"{'env steps/s (acting, incl. inference)':42s} {env_rate:10.0f}   (mean {np.mean(present):.1f} agents present)")

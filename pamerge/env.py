@@ -79,12 +79,17 @@ class MergeEnv(ParallelEnv):
 
     def __init__(self, scenario: ScenarioConfig | None = None, reward: RewardWeights | None = None,
                  backend: str = "sumo", *, controller: str = "rl", gui: bool = False,
-                 connection: str = "libsumo", seed: int = 0) -> None:
+                 connection: str = "libsumo", seed: int = 0, simulator: Simulator | None = None) -> None:
+        """``backend`` names the simulator (the user-facing way); ``simulator`` passes a ready
+        :class:`~pamerge.sim.Simulator` instead (its ``cfg`` must be ``scenario``; ``backend`` then only
+        labels it). The env owns either and stops it in :meth:`close`."""
         if backend not in BACKENDS:
             raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
+        if simulator is not None and scenario is not None and getattr(simulator, "cfg", scenario) != scenario:
+            raise ValueError("simulator.cfg differs from scenario: build the simulator from the same ScenarioConfig")
         if controller not in CONTROLLERS:
             raise ValueError(f"controller = {controller!r} is invalid: choose one of {list(CONTROLLERS)}")
-        self.scenario = scenario or ScenarioConfig()
+        self.scenario = scenario or getattr(simulator, "cfg", None) or ScenarioConfig()
         self.weights = reward or RewardWeights()
         self.backend, self.controller = backend, controller
         self.render_mode = None
@@ -95,7 +100,7 @@ class MergeEnv(ParallelEnv):
         self._act_space = spaces.Discrete(cfg.n_actions)
         self._acc = np.asarray(cfg.accelerations, dtype=float)
         self._keep_speed = int(np.argmin(np.abs(self._acc)))
-        self.sim = make_simulator(cfg, backend, gui=gui, connection=connection)
+        self.sim = simulator if simulator is not None else make_simulator(cfg, backend, gui=gui, connection=connection)
         self._seeds = np.random.default_rng(seed)
         self.history = KinematicHistory(cfg.n_vehicles, cfg.window)
         self.agents: list[str] = []

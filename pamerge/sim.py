@@ -21,12 +21,65 @@ import numpy as np
 from pamerge.config import ScenarioConfig
 from pamerge.scenario import VehicleSpec
 
-__all__ = ["Snapshot", "Simulator", "ROAD_HIGHWAY", "ROAD_RAMP"]
+__all__ = ["Snapshot", "Simulator", "ROAD_HIGHWAY", "ROAD_RAMP", "DriverParams", "IDM_PARAMS", "AGENT_PARAMS",
+           "RouteTable"]
 
 ROAD_HIGHWAY = 0
 """``Snapshot.road`` value of a vehicle on the highway (before or after the merge point)."""
 ROAD_RAMP = 1
 """``Snapshot.road`` value of a vehicle still on the merge road (before the merge point)."""
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """One vehicle type's driving parameters, the same in every backend (SUMO's vTypes are written from
+    these records, and the highway-env port's IDM and insertion rules read them)."""
+
+    accel: float
+    """Maximum (IDM: desired) acceleration, m/s^2."""
+    decel: float
+    """Comfortable deceleration, m/s^2."""
+    emergency_decel: float
+    """Hardest possible deceleration, m/s^2 (SUMO's passenger default: 9)."""
+    tau: float
+    """Desired time headway, s."""
+    min_gap: float
+    """Standstill gap to the leader's rear bumper, m."""
+    delta: float = 4.0
+    """IDM acceleration exponent."""
+
+
+IDM_PARAMS = DriverParams(accel=2.6, decel=4.5, emergency_decel=9.0, tau=1.0, min_gap=2.5)
+"""The IDM baseline's vehicles (SUMO vType ``pamerge_idm``, carFollowModel IDM, desired speed ``v_desired``)."""
+
+AGENT_PARAMS = DriverParams(accel=6.0, decel=6.0, emergency_decel=9.0, tau=1.0, min_gap=2.5)
+"""The agents' vehicles (SUMO vType ``pamerge_agent``; only the insertion check uses them, commands drive them)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RouteTable:
+    """Per-slot route facts every backend needs, ``(N,)`` arrays built once per episode from the specs."""
+
+    ramp: np.ndarray
+    """bool: the vehicle enters on the merge road (route ``M``)."""
+    lane: np.ndarray
+    """int: its lane (merge-road vehicles: 0)."""
+    s0: np.ndarray
+    """Path coordinate ``s`` of the route's start, m: 0 on the highway, ``merge_position - ramp path``."""
+
+    @classmethod
+    def from_specs(cls, vehicles: Sequence[VehicleSpec], ramp_start: float) -> "RouteTable":
+        """The table of ``vehicles`` (sorted by slot); ``ramp_start`` is ``s`` at the merge road's start, m."""
+        ramp = np.array([v.route == "M" for v in vehicles], dtype=bool)
+        return cls(ramp=ramp, lane=np.array([v.lane for v in vehicles], dtype=np.int64),
+                   s0=np.where(ramp, ramp_start, 0.0))
+
+    def fill_road_and_lane(self, snap: "Snapshot", merge_s: float) -> None:
+        """Set ``snap.road`` (merge road until the merge point ``merge_s``) and ``snap.lane`` from the
+        table and ``snap.s`` / ``snap.present``; absent slots get highway / 0."""
+        on_ramp = self.ramp & snap.present & (snap.s < merge_s)
+        snap.road[:] = np.where(on_ramp, ROAD_RAMP, ROAD_HIGHWAY)
+        snap.lane[:] = np.where(snap.present, self.lane, 0)
 
 
 @dataclass

@@ -164,3 +164,18 @@ def test_information_states_batched_equals_one_by_one():
             for n in range(5):
                 want = kin[i, j, front[i, j, n]].reshape(-1) if front[i, j, n] >= 0 else np.zeros(16)
                 np.testing.assert_array_equal(one[n, 4:20], want.astype(np.float32))
+
+
+def test_merge_env_accepts_a_ready_simulator():
+    from pamerge.env import make_simulator
+
+    sim = make_simulator(TINY, "highway")
+    env = MergeEnv(simulator=sim, backend="highway")
+    try:
+        assert env.scenario is TINY and env.sim is sim
+        steps = list(rollout(env, RandomPolicy(1), 4))
+        assert steps and steps[-1].next.done and set(env.lane_shapes()) == set(sim.lane_shapes())
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="simulator.cfg differs"):
+        MergeEnv(ScenarioConfig(n_vehicles=3), simulator=make_simulator(TINY, "highway"))

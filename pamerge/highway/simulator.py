@@ -43,7 +43,7 @@ from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.highway.traffic_rules import (AGENT, IDM, NONE, POSITION_EPS, MergeRules, insertion_ok, leaders,
                                            merge_permission)
 from pamerge.scenario import VehicleSpec
-from pamerge.sim import ROAD_HIGHWAY, ROAD_RAMP, Snapshot
+from pamerge.sim import RouteTable, Snapshot
 
 __all__ = ["HighwaySimulator"]
 
@@ -82,9 +82,8 @@ class HighwaySimulator:
         self._path = [self._road.paths[(v.route, v.lane)] for v in self.specs]
         keys = list(self._road.paths)
         self._path_id = np.array([keys.index((v.route, v.lane)) for v in self.specs], dtype=np.int64)  # (N,)
-        self._ramp_route = np.array([v.route == "M" for v in self.specs], dtype=bool)
-        self._lane = np.array([v.lane for v in self.specs], dtype=np.int64)
-        self._s0 = np.array([p.s0 for p in self._path])
+        self._routes = RouteTable.from_specs(self.specs, self._road.paths[("M", 0)].s0)  # highway paths: s0 = 0
+        self._lane, self._s0 = self._routes.lane, self._routes.s0
         self._end = np.array([p.length for p in self._path])
         self._length = np.array([v.length for v in self.specs])
         self._step_ms = step_ms = round(cfg.step_length * 1000)
@@ -237,7 +236,7 @@ class HighwaySimulator:
         return np.where(self._present, self._s0 + self._u, 0.0)
 
     def _on_ramp(self, s: np.ndarray, present: np.ndarray) -> np.ndarray:
-        return self._ramp_route & present & (s < self.rules.merge_s)
+        return self._routes.ramp & present & (s < self.rules.merge_s)
 
     def _idm_accelerations(self) -> np.ndarray:
         """IDM accelerations of all present vehicles from the state at the start of the step, m/s^2."""
@@ -273,8 +272,7 @@ class HighwaySimulator:
         snap.v[:] = np.where(p, self._v, 0.0)
         snap.a[:] = np.where(p, self._a, 0.0)
         snap.s[:] = s
-        snap.road[:] = np.where(self._on_ramp(s, p), ROAD_RAMP, ROAD_HIGHWAY)
-        snap.lane[:] = np.where(p, self._lane, 0)
+        self._routes.fill_road_and_lane(snap, self.rules.merge_s)
         snap.fuel[:] = np.where(p, fuel_mg_per_s(snap.v, snap.a), 0.0)
         return snap
 

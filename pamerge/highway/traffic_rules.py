@@ -20,8 +20,8 @@ of :mod:`pamerge.sim` (front bumper, m), so they are testable without a simulato
   a given speed: it must keep ``min_gap`` to the leader and its speed must be safe (Krauss' safe speed
   for the controlled agents, IDM's for the IDM baseline).
 
-The IDM and vehicle-type numbers (:data:`IDM`, :data:`AGENT`) are those of SUMO's vTypes in
-:func:`pamerge.sumo.vehicle_types_xml`; a test keeps them equal.
+The IDM and vehicle-type numbers (:data:`IDM`, :data:`AGENT`) are the records of :mod:`pamerge.sim`
+from which :func:`pamerge.sumo.vehicle_types_xml` writes SUMO's vTypes: one source for both backends.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pamerge.config import ScenarioConfig
+from pamerge.sim import AGENT_PARAMS, IDM_PARAMS, DriverParams
 
 __all__ = ["DriverParams", "IDM", "AGENT", "POSITION_EPS", "MergeRules", "leaders", "merge_permission",
            "time_to_cover", "insertion_ok", "NONE"]
@@ -43,29 +44,11 @@ POSITION_EPS = 0.1
 """A vehicle arrives once its front is within this distance of the end of its route, m (SUMO's POSITION_EPS)."""
 
 
-@dataclass(frozen=True)
-class DriverParams:
-    """One SUMO vehicle type's driving parameters."""
+IDM = IDM_PARAMS
+"""SUMO vType ``pamerge_idm`` (carFollowModel IDM): :data:`pamerge.sim.IDM_PARAMS`."""
 
-    accel: float
-    """Maximum (IDM: desired) acceleration, m/s^2."""
-    decel: float
-    """Comfortable deceleration, m/s^2."""
-    emergency_decel: float
-    """Hardest possible deceleration, m/s^2 (SUMO's passenger default: 9)."""
-    tau: float
-    """Desired time headway, s."""
-    min_gap: float
-    """Standstill gap to the leader's rear bumper, m."""
-    delta: float = 4.0
-    """IDM acceleration exponent."""
-
-
-IDM = DriverParams(accel=2.6, decel=4.5, emergency_decel=9.0, tau=1.0, min_gap=2.5)
-"""SUMO vType ``pamerge_idm`` (carFollowModel IDM)."""
-
-AGENT = DriverParams(accel=6.0, decel=6.0, emergency_decel=9.0, tau=1.0, min_gap=2.5)
-"""SUMO vType ``pamerge_agent`` (Krauss; only its insertion check matters, commands drive it)."""
+AGENT = AGENT_PARAMS
+"""SUMO vType ``pamerge_agent``: :data:`pamerge.sim.AGENT_PARAMS`."""
 
 
 @dataclass(frozen=True)

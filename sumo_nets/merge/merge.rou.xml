@@ -13,8 +13,8 @@
      in the first 100 s, half on route M, the highway ones split over both lanes, departing at the mean
      initial speeds (8.5 m/s on the highway, 6 m/s on the merge road). -->
 <routes>
-    <vType id="pamerge_agent" length="5.0" width="1.8" minGap="2.5" speedFactor="1" speedDev="0" sigma="0" accel="6" decel="6" emergencyDecel="9" maxSpeed="30.0" color="0,0.6,1"/>
-    <vType id="pamerge_idm" length="5.0" width="1.8" minGap="2.5" speedFactor="1" speedDev="0" sigma="0" carFollowModel="IDM" accel="2.6" decel="4.5" tau="1.0" maxSpeed="15.0" color="1,0.8,0"/>
+    <vType id="pamerge_agent" length="5.0" width="1.8" speedFactor="1" speedDev="0" sigma="0" minGap="2.5" accel="6" decel="6" emergencyDecel="9" tau="1" maxSpeed="30.0" color="0,0.6,1"/>
+    <vType id="pamerge_idm" length="5.0" width="1.8" speedFactor="1" speedDev="0" sigma="0" carFollowModel="IDM" delta="4" minGap="2.5" accel="2.6" decel="4.5" emergencyDecel="9" tau="1" maxSpeed="15.0" color="1,0.8,0"/>
     <route id="HW" edges="hw_in hw_out"/>
     <route id="M" edges="ramp hw_out"/>
 
