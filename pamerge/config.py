@@ -273,15 +273,21 @@ class TrainConfig:
     """Clip the gradient norm to this value; 0 disables clipping."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many episodes (and at the end)."""
+    validate_every: int = 10
+    """Validate the greedy policy every this many episodes (and after the last one): see
+    :mod:`pamerge.validation` (the paper has no validation; it decides ``best.pt``)."""
+    validation_episodes: int = 5
+    """Validation scenarios per check (0 disables validation and ``best.pt``)."""
     reward_scale: float = 1.0
     """Multiply rewards by this inside the loss only (the paper's r(t) is ~10-30 per step; 1 = paper)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self)
         for name in ("episodes", "batch_size", "target_update_episodes", "buffer_size", "update_every",
-                     "checkpoint_every"):
+                     "checkpoint_every", "validate_every"):
             _integer(self, name, 1)
         _integer(self, "learning_starts", 0)
+        _integer(self, "validation_episodes", 0, 1_000)
         if not 0.0 <= self.gamma <= 1.0:
             _fail(self, "gamma", self.gamma, "must be in [0, 1]")
         _positive(self, "lr")
@@ -332,7 +338,7 @@ PRESETS: dict[str, Preset] = {
         scenario=ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=200),
         model=ModelConfig(d_model=16, n_heads=2, ffn_hidden=32, q_hidden=32, mixer_embed=16, hypernet_hidden=32),
         train=TrainConfig(episodes=3, batch_size=32, buffer_size=5_000, learning_starts=64, update_every=4,
-                          checkpoint_every=1, lr=5e-4),
+                          checkpoint_every=1, lr=5e-4, validate_every=1, validation_episodes=1),
     ),
     # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s. Learning choices (measured on
     # this preset): one update per 4 env steps; rewards x0.01 in the loss and double-Q targets, without
@@ -343,7 +349,8 @@ PRESETS: dict[str, Preset] = {
         scenario=ScenarioConfig(n_vehicles=8, depart_max=30.0, max_steps=400),
         train=TrainConfig(episodes=80, batch_size=128, buffer_size=200_000, learning_starts=1_000,
                           update_every=4, eps_decay=0.95, target_update_episodes=2, lr=5e-4,
-                          checkpoint_every=10, reward_scale=0.01, double_q=True),
+                          checkpoint_every=10, reward_scale=0.01, double_q=True, validate_every=5,
+                          validation_episodes=5),
     ),
     # The paper: Tables I-III.
     "paper": Preset(name="paper"),

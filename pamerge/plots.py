@@ -1,8 +1,8 @@
 """Figures like the paper's: training curves (Fig. 2) and the evaluation comparison (Fig. 3).
 
 Every function returns the matplotlib ``Figure`` and, given ``out``, also writes ``out.png`` and
-``out.svg``. Training curves are smoothed with a trailing moving average; with several seeds the line
-is the mean over seeds and the band spans the lowest to the highest seed.
+``out.svg``. Training curves are smoothed with a trailing moving average; with several seeds every
+seed is drawn thin and the mean bold, with its 95% confidence band over seeds.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ matplotlib.rcParams.setdefault("svg.hashsalt", "pamerge")  # reproducible SVG id
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["read_metrics", "smooth", "training_curves", "evaluation_comparison", "summary_table", "save"]
+__all__ = ["read_metrics", "read_validation", "seed_band", "smooth", "training_curves", "evaluation_comparison", "summary_table", "save"]
 
 COLORS = {"pa-qmix": "#1f77b4", "vqmix": "#ff7f0e", "idm": "#2ca02c", "random": "#7f7f7f"}
 TRAIN_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
@@ -53,25 +53,57 @@ def save(fig: plt.Figure, out: Path | str | None) -> None:
     fig.savefig(out.with_suffix(".svg"), bbox_inches="tight", metadata={"Date": None})
 
 
+def read_validation(run: Path | str) -> dict[str, np.ndarray] | None:
+    """A run folder's ``validation.csv`` as ``{column: (C,) array}``, or None if it has none."""
+    path = Path(run) / "validation.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else None
+
+
+def seed_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and its 95% t-interval, ``curves (S, E) -> (mean, low, high)`` each ``(E,)``
+    (the band is empty for one seed)."""
+    from pamerge.evaluate import confidence_interval
+
+    stats = np.array([confidence_interval(curves[:, e]) for e in range(curves.shape[1])])  # (E, 2)
+    return stats[:, 0], stats[:, 0] - stats[:, 1], stats[:, 0] + stats[:, 1]
+
+
 def training_curves(runs: Mapping[str, Sequence[Path | str]], out: Path | str | None = None,
                     window: int = 10) -> plt.Figure:
-    """Fig. 2: ``{label: [run folders (one per seed)]}`` -> reward, velocity, collisions, fuel per episode."""
-    fig, axes = plt.subplots(1, len(TRAIN_PANELS), figsize=(4.2 * len(TRAIN_PANELS), 3.2), constrained_layout=True)
+    """Fig. 2 over seeds: ``{label: [run folders (one per seed)]}`` -> reward, velocity, collisions, fuel.
+
+    Top row: training episodes (trailing mean over ``window``); bottom row, where the runs have a
+    ``validation.csv``: the validation checks. Every seed's curve is drawn thin, the mean over seeds
+    bold with its 95% confidence band (t-interval over seeds).
+    """
+    with_val = any(read_validation(f) is not None for fs in runs.values() for f in fs)
+    n_rows = 2 if with_val else 1
+    fig, axes = plt.subplots(n_rows, len(TRAIN_PANELS), figsize=(4.2 * len(TRAIN_PANELS), 3.0 * n_rows),
+                             constrained_layout=True, squeeze=False)
     for label, folders in runs.items():
-        data = [read_metrics(f) for f in folders]
-        if not data:
-            continue
-        n_ep = min(len(d["episode"]) for d in data)
-        for ax, (key, title) in zip(axes, TRAIN_PANELS):
-            curves = np.stack([smooth(d[key][:n_ep], window) for d in data])  # (seeds, E)
-            x = np.arange(n_ep)
-            color = COLORS.get(label)
-            ax.plot(x, curves.mean(0), color=color, label=f"{label} ({len(data)} seed{'s' * (len(data) > 1)})")
-            if len(data) > 1:
-                ax.fill_between(x, curves.min(0), curves.max(0), color=color, alpha=0.2, linewidth=0)
-            ax.set_title(title)
-            ax.set_xlabel("episode")
-    axes[0].legend(fontsize=8)
+        color = COLORS.get(label)
+        for row, reader in enumerate((read_metrics, read_validation)[:n_rows]):
+            data = [d for d in (reader(f) for f in folders) if d is not None]
+            if not data:
+                continue
+            n = min(len(d["episode"]) for d in data)
+            x = data[0]["episode"][:n] + (1 if row == 0 else 0)   # episodes done
+            for ax, (key, title) in zip(axes[row], TRAIN_PANELS):
+                curves = np.stack([smooth(d[key][:n], window) if row == 0 else d[key][:n] for d in data])  # (S, E)
+                for c in curves:
+                    ax.plot(x, c, color=color, lw=0.6, alpha=0.35)
+                mean, lo, hi = seed_band(curves)
+                ax.plot(x, mean, color=color, lw=2.0,
+                        label=f"{label} ({len(data)} seed{'s' * (len(data) > 1)})")
+                if len(data) > 1:
+                    ax.fill_between(x, lo, hi, color=color, alpha=0.2, linewidth=0)
+                ax.set_title(("training: " if row == 0 else "validation: ") + title, fontsize=10)
+                ax.set_xlabel("episodes trained")
+    axes[0, 0].legend(fontsize=8)
     return _finish(fig, out)
 
 
@@ -103,13 +135,17 @@ def summary_table(result: Mapping, metrics: Sequence[str] = ("reward", "mean_spe
                                                              "collision_free", "arrivals", "waiting_time"),
                   digits: int = 2) -> str:
     """A Markdown table of ``mean ± ci95`` per policy and metric (n = scenarios; learned policies are
-    averaged over their checkpoints on each scenario first)."""
+    averaged over their checkpoints on each scenario first). ``checkpoints`` says how many files and
+    which kind (``policy.pt``: final, ``best.pt``: best validation check)."""
     head = "| policy | n | checkpoints | " + " | ".join(metrics) + " |"
     lines = [head, "|" + " --- |" * (len(metrics) + 3)]
     for label, s in result["summary"].items():
         cells = [f"{s[m]['mean']:.{digits}f} ± {s[m]['ci95']:.{digits}f}" for m in metrics]
         first = s[metrics[0]]
-        ckpts = first.get("sources", 1) if label not in ("idm", "random") else "-"
+        ckpts = "-"
+        if label not in ("idm", "random"):
+            files = sorted({Path(str(r.get("source", ""))).name for r in result.get("episodes", {}).get(label, [])})
+            ckpts = f"{first.get('sources', 1)} ({', '.join(files)})" if files else str(first.get("sources", 1))
         lines.append(f"| {label} | {first['n']} | {ckpts} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

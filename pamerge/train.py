@@ -5,8 +5,10 @@ transitions, update every ``update_every`` steps, refresh the targets every ``ta
 episodes, log a row of ``metrics.csv`` and checkpoint every ``checkpoint_every`` episodes.
 
 A run folder holds ``config.json`` (the full preset, algorithm, seed, backend), ``metrics.csv`` (one row
-per episode), ``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically) and,
-at the end, ``policy.pt`` (weights only, for evaluation and recording).
+per episode), ``validation.csv`` (one row per validation check, see :mod:`pamerge.validation`),
+``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically), ``best.pt`` (the
+policy of the best validation check so far) and, at the end, ``policy.pt`` (the final policy). Both
+policies hold weights only, for evaluation and recording.
 
 Episodes run through :func:`pamerge.runner.rollout`; the env decides when an episode ends and whether
 it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_seed`, in
@@ -15,7 +17,6 @@ it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_see
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from pathlib import Path
@@ -30,10 +31,12 @@ from pamerge.checkpoint import CheckpointError, atomic_write, load_checkpoint, s
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.metrics import METRIC_NAMES
+from pamerge.policies import QMIXPolicy
 from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, target_update_due
 from pamerge.replay import ReplayBuffer
 from pamerge.runner import rollout
-from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed
+from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed, validation_seeds
+from pamerge.validation import BEST_RULE, VALIDATION_COLUMNS, better, read_csv, validate, write_csv
 
 __all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
 
@@ -44,20 +47,11 @@ class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
-            w.writeheader()
-            w.writerows(rows)
-    atomic_write(path, write)
-
-
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as fh:
-        return [dict(r) for r in csv.DictReader(fh)]
+def _policy_payload(algo: str, preset: Preset, seed: int, learner: QMixLearner, episodes: int,
+                    **extra: Any) -> dict[str, Any]:
+    """What ``policy.pt`` and ``best.pt`` hold: weights, preset, algorithm, and where they came from."""
+    return {"algo": algo, "preset": preset.to_dict(), "seed": seed, "episodes": episodes,
+            "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(), **extra}
 
 
 def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str = "sumo", resume: bool = False,
@@ -80,7 +74,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     rng = np.random.default_rng(seed)                  # exploration and replay sampling
     learner = QMixLearner(sc, preset.model, tc, attention=algorithm.attention)
     replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
-    start, total_steps, rows = 0, 0, []
+    start, total_steps, rows, val_rows, best, elapsed = 0, 0, [], [], None, 0.0
     ckpt_path = out / "checkpoint.pt"
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
     if resume:
@@ -93,7 +87,10 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         rng.bit_generator.state = json.loads(ck["numpy_rng"])
         torch.set_rng_state(ck["torch_rng"])
         start, total_steps = int(ck["episode"]), int(ck["total_steps"])
-        rows = [r for r in _read_csv(out / "metrics.csv") if int(r["episode"]) < start]
+        rows = [r for r in read_csv(out / "metrics.csv") if int(r["episode"]) < start]
+        val_rows = [r for r in read_csv(out / "validation.csv") if int(r["episode"]) <= start]
+        best = ck.get("best")
+        elapsed = float(rows[-1]["wall_time"]) if rows else 0.0
     else:
         if ckpt_path.exists():
             raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose a new --out")
@@ -101,7 +98,10 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
     env = MergeEnv(sc, preset.reward, backend, seed=seed)
     actor = EpsilonGreedyActor(learner, rng)
-    t_start = time.perf_counter()
+    greedy = QMIXPolicy(learner.agent, algo, preset)        # validation: ε = 0, draws nothing from rng
+    learner.agent.train()
+    val_seeds = validation_seeds(tc.validation_episodes)
+    t_start = time.perf_counter() - elapsed                   # wall_time continues across --resume
 
     def checkpoint(next_episode: int) -> None:
         name = f"replay-e{next_episode}.npz"
@@ -112,12 +112,12 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         save_checkpoint(ckpt_path, {
             "algo": algo, "preset": preset.to_dict(), "config": config, "episode": next_episode,
             "total_steps": total_steps, "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(),
-            "learner": learner.state_dict(), "replay_file": name,
+            "learner": learner.state_dict(), "replay_file": name, "best": best,
             "numpy_rng": json.dumps(rng.bit_generator.state), "torch_rng": torch.get_rng_state()})
         for old in out.glob("replay-e*.npz"):
             if old.name != name:
                 old.unlink()
-        _write_csv(out / "metrics.csv", rows)
+        write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
 
     # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
     # thread count makes a seed give the same numbers on every machine (reductions depend on it).
@@ -155,15 +155,23 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
                          "loss": float(np.mean(losses)) if losses else float("nan"), "updates": len(losses),
                          "wall_time": round(time.perf_counter() - t_start, 3)})
             bar.set_postfix(reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}")
+            # -- validation: the greedy policy on fixed scenarios; keep the best ----------------------
+            if val_seeds and ((ep + 1) % tc.validate_every == 0 or ep + 1 == total):
+                row = validate(env, greedy, val_seeds, ep + 1)
+                learner.agent.train()
+                val_rows.append(row)
+                write_csv(out / "validation.csv", VALIDATION_COLUMNS, val_rows)
+                if better(row, best):
+                    best = {"episode": ep + 1, "collisions": row["collisions"], "reward": row["reward"]}
+                    save_checkpoint(out / "best.pt", _policy_payload(algo, preset, seed, learner, ep + 1,
+                                                                     kind="best", rule=BEST_RULE, validation=row))
             if (ep + 1) % tc.checkpoint_every == 0 or ep + 1 == total:
                 checkpoint(ep + 1)
             else:
-                _write_csv(out / "metrics.csv", rows)
+                write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
     finally:
         env.close()
         bar.close()
         torch.set_num_threads(threads)
-    save_checkpoint(out / "policy.pt", {"algo": algo, "preset": preset.to_dict(), "seed": seed,
-                                        "episodes": total, "agent": learner.agent.state_dict(),
-                                        "mixer": learner.mixer.state_dict()})
+    save_checkpoint(out / "policy.pt", _policy_payload(algo, preset, seed, learner, total, kind="final"))
     return out

@@ -99,3 +99,26 @@ def test_pooled_checkpoints_are_averaged_per_scenario(policy_file):
     single = evaluate([spec], QUICK, 2, progress=False)["summary"]["pa-qmix"]["reward"]
     assert s["mean"] == pytest.approx(single["mean"]) and s["ci95"] == pytest.approx(single["ci95"])
     assert all(r["source"] == str(policy_file) for r in res["episodes"]["pa-qmix"])
+
+
+def test_validation_seeds_never_overlap_training_or_evaluation_seeds():
+    from pamerge.seeds import SEED_LIMIT, VALIDATION_SEED_BASE, validation_seeds
+
+    val = validation_seeds(1000)
+    assert val[0] == VALIDATION_SEED_BASE and val[-1] < SEED_LIMIT and len(set(val)) == 1000
+    # Training seeds are < TRAIN_SEED_LIMIT by construction (a modulo); evaluation seeds stop below the
+    # validation range for any allowed number of episodes.
+    assert max(episode_seed(s, e) for s in range(5) for e in range(200)) < TRAIN_SEED_LIMIT <= EVAL_SEED_BASE
+    assert eval_seeds(3)[-1] < VALIDATION_SEED_BASE
+    with pytest.raises(ValueError, match="episodes"):   # the largest evaluation would reach the validation range
+        eval_seeds(VALIDATION_SEED_BASE - EVAL_SEED_BASE + 1)
+
+
+def test_best_rule_prefers_fewer_collisions_then_reward():
+    from pamerge.validation import better
+
+    assert better({"collisions": 0.2, "reward": 10.0}, None)
+    assert better({"collisions": 0.0, "reward": 1.0}, {"collisions": 0.2, "reward": 99.0})
+    assert better({"collisions": 0.2, "reward": 11.0}, {"collisions": 0.2, "reward": 10.0})
+    assert not better({"collisions": 0.2, "reward": 10.0}, {"collisions": 0.2, "reward": 10.0})   # tie: keep
+    assert not better({"collisions": 0.4, "reward": 99.0}, {"collisions": 0.2, "reward": 1.0})

@@ -1,0 +1,73 @@
+"""Validation during training: the greedy policy on a fixed set of scenarios, and the kept best policy.
+
+Every ``TrainConfig.validate_every`` episodes (and after the last one) training runs the current
+utility network greedily (ε = 0, no exploration draws, so the training run itself is unchanged) on
+the first ``TrainConfig.validation_episodes`` validation scenarios of :func:`pamerge.seeds.validation_seeds`
+-- the same scenarios for every run and every check, disjoint from training and held-out evaluation
+seeds. Each check is one row of ``validation.csv`` (:data:`VALIDATION_COLUMNS`: means over the
+scenarios).
+
+The best policy (``best.pt``) is chosen by :func:`better`: **fewest collisions per episode, then the
+highest reward per episode; on a tie the earlier check stays**. Collisions come first because the
+paper's question is safety; the reward breaks ties between equally safe policies.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from pamerge.checkpoint import atomic_write
+from pamerge.env import MergeEnv
+from pamerge.runner import Actor, run_episode
+
+__all__ = ["VALIDATION_COLUMNS", "BEST_RULE", "validate", "better", "write_csv", "read_csv"]
+
+VALIDATION_COLUMNS = ("episode", "scenarios", "reward", "collisions", "collision_free", "mean_speed",
+                      "mean_speed_ramp", "fuel_g", "arrivals", "waiting_time", "seconds")
+"""Columns of ``validation.csv``: ``episode`` = training episodes done; the metrics are means over the
+validation scenarios; ``seconds`` = wall time of the check."""
+
+BEST_RULE = "fewest validation collisions per episode, then highest validation reward; ties keep the earlier"
+"""How ``best.pt`` is chosen (also stored in it)."""
+
+
+def validate(env: MergeEnv, policy: Actor, seeds: Sequence[int], episode: int) -> dict[str, float]:
+    """Run ``policy`` once on each scenario of ``seeds``; one ``validation.csv`` row (means over them)."""
+    start = time.perf_counter()
+    runs = [run_episode(env, policy, s) for s in seeds]
+    row: dict[str, float] = {"episode": episode, "scenarios": len(runs)}
+    for key in VALIDATION_COLUMNS[2:-1]:
+        row[key] = float(np.mean([m[key] for m in runs]))
+    row["seconds"] = round(time.perf_counter() - start, 3)
+    return row
+
+
+def better(row: Mapping[str, Any], best: Mapping[str, Any] | None) -> bool:
+    """Whether validation ``row`` beats ``best`` (None: nothing yet) under :data:`BEST_RULE`."""
+    if best is None:
+        return True
+    c, c_best = float(row["collisions"]), float(best["collisions"])
+    return c < c_best or (c == c_best and float(row["reward"]) > float(best["reward"]))
+
+
+def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``rows`` under ``columns`` to ``path`` atomically (a crash leaves the old file)."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(columns))
+            w.writeheader()
+            w.writerows(rows)
+    atomic_write(path, write)
+
+
+def read_csv(path: Path) -> list[dict[str, Any]]:
+    """The rows of a CSV written by :func:`write_csv` (strings), or ``[]`` if there is no file."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return [dict(r) for r in csv.DictReader(fh)]
