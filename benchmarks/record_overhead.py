@@ -2,8 +2,8 @@
 
 Three loops run the same scenario seed, side by side in one run:
 
-* ``episode``: ``policy.act`` (the utility network on all N slots: Q-values and attention) and
-  ``env.step`` -- what evaluation does;
+* ``episode``: :func:`pamerge.runner.rollout` -- ``policy.act`` (the utility network on all N slots:
+  Q-values and attention) and ``env.step_slots`` -- what evaluation does;
 * ``trace``: the same through :func:`pamerge.record.trace_episode`, which also keeps what a recording
   shows (positions, neighbours, attention, Q-values, rewards) in memory;
 * ``recording``: :func:`pamerge.record.record_episode`, the trace plus writing the ``.rrd`` file.
@@ -29,18 +29,21 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
+from pamerge.benchtools import best_of, table
 from pamerge.config import PRESETS, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
 from pamerge.policies import QMIXPolicy, load_policy
 from pamerge.record import record_episode, trace_episode
+from pamerge.runner import rollout
+from pamerge.transition import Transition
 
 __all__ = ["KeepSpeed", "Timing", "scenario_from_args", "main"]
 
@@ -60,10 +63,10 @@ class KeepSpeed:
         """The inner policy's Q-values of the last call, ``(N, A)``."""
         return self.inner.last_q
 
-    def act(self, env: MergeEnv) -> dict[str, int]:
+    def act(self, state: Transition) -> np.ndarray:
         """Compute what the policy would do, then return "keep the speed" for every agent."""
-        self.inner.act(env)
-        return {a: KEEP_SPEED for a in env.agents}
+        self.inner.act(state)
+        return np.where(state.acting, KEEP_SPEED, -1)
 
 
 @dataclass(frozen=True)
@@ -85,21 +88,13 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
                           max_steps=args.max_steps, window=base.window)
 
 
-def _timed(name: str, run: Callable[[], tuple[int, int]]) -> Timing:
-    start, start_cpu = time.perf_counter(), time.process_time()
-    steps, size = run()
-    return Timing(name, steps, time.perf_counter() - start, time.process_time() - start_cpu, size)
-
-
 def _table(rows: Sequence[Timing]) -> str:
     base = rows[0]
-    head = f"{'loop':<10} {'steps':>6} {'s':>7} {'ms/step':>8} {'CPU ms/step':>11} {'x episode':>9} {'file MB':>8} {'kB/step':>8}"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        size = f"{r.bytes / 1e6:>8.2f} {r.bytes / 1e3 / r.steps:>8.1f}" if r.bytes else f"{'-':>8} {'-':>8}"
-        lines.append(f"{r.name:<10} {r.steps:>6d} {r.seconds:>7.2f} {1e3 * r.seconds / r.steps:>8.2f} "
-                     f"{1e3 * r.cpu_seconds / r.steps:>11.2f} {r.seconds / base.seconds:>9.2f} {size}")
-    return "\n".join(lines)
+    columns = [("loop", "<10"), ("steps", ">6d"), ("s", ">7.2f"), ("ms/step", ">8.2f"), ("CPU ms/step", ">11.2f"),
+               ("x episode", ">9.2f"), ("file MB", ">8.2f"), ("kB/step", ">8.1f")]
+    return table(columns, [(r.name, r.steps, r.seconds, 1e3 * r.seconds / r.steps, 1e3 * r.cpu_seconds / r.steps,
+                            r.seconds / base.seconds, r.bytes / 1e6 if r.bytes else "-",
+                            r.bytes / 1e3 / r.steps if r.bytes else "-") for r in rows])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -132,12 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = out_dir / "episode.rrd"
 
     def episode() -> tuple[int, int]:
-        env.reset(seed=args.seed)
-        steps = 0
-        while env.agents:
-            env.step(actor.act(env))
-            steps += 1
-        return steps, 0
+        return sum(1 for _ in rollout(env, actor, args.seed)), 0
 
     def trace() -> tuple[int, int]:
         return trace_episode(actor, env, args.seed).steps, 0  # type: ignore[arg-type]
@@ -151,12 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"({'checkpoint ' + str(args.checkpoint) if args.checkpoint else 'fresh paper-size network'}), "
           f"act = {args.act}; backend {args.backend}; torch threads {args.threads}; {args.repeats} repeats")
     loops = {"episode": episode, "trace": trace, "recording": recording}
-    best: dict[str, Timing] = {}
-    for _ in range(args.repeats):
-        for name, run in loops.items():
-            t = _timed(name, run)
-            if name not in best or t.seconds < best[name].seconds:
-                best[name] = t
+    best = {name: Timing(name, t.value[0], t.seconds, t.cpu_seconds, t.value[1])
+            for name, t in best_of(loops, args.repeats).items()}
     env.close()
     out.unlink(missing_ok=True)
     out_dir.rmdir()

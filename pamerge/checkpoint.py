@@ -23,13 +23,13 @@ from typing import Any, Callable, Iterator
 
 import torch
 
+from pamerge.algorithms import ALGOS
+
 __all__ = ["FORMAT", "ALGOS", "CheckpointError", "atomic_write", "save_checkpoint", "load_checkpoint",
            "check_writable_dir", "check_writable_file"]
 
 FORMAT = "pamerge-qmix"
 VERSION = 1
-ALGOS = ("pa-qmix", "vqmix")
-"""Learned algorithms: partial-attention QMIX and the no-attention ablation."""
 
 
 class CheckpointError(ValueError):

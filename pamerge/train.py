@@ -5,16 +5,18 @@ transitions, update every ``update_every`` steps, refresh the targets every ``ta
 episodes, log a row of ``metrics.csv`` and checkpoint every ``checkpoint_every`` episodes.
 
 A run folder holds ``config.json`` (the full preset, algorithm, seed, backend), ``metrics.csv`` (one row
-per episode), ``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically) and,
-at the end, ``policy.pt`` (weights only, for evaluation and recording).
+per episode), ``validation.csv`` (one row per validation check, see :mod:`pamerge.validation`),
+``checkpoint.pt`` + ``replay-e<k>.npz`` (latest resumable state, written atomically), ``best.pt`` (the
+policy of the best validation check so far) and, at the end, ``policy.pt`` (the final policy). Both
+policies hold weights only, for evaluation and recording.
 
-Episode scenario seeds are drawn from ``[0, TRAIN_SEED_LIMIT)``; evaluation uses seeds above it, so it
-never sees a training scenario.
+Episodes run through :func:`pamerge.runner.rollout`; the env decides when an episode ends and whether
+it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_seed`, in
+``[0, TRAIN_SEED_LIMIT)``; evaluation uses seeds above it, so it never sees a training scenario.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 import zipfile
@@ -26,18 +28,19 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pamerge.checkpoint import (ALGOS, CheckpointError, atomic_write, check_writable_dir, load_checkpoint,
-                                save_checkpoint)
+from pamerge.algorithms import get_algorithm
+from pamerge.checkpoint import CheckpointError, atomic_write, check_writable_dir, load_checkpoint, save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.metrics import METRIC_NAMES
-from pamerge.qmix import QMixLearner, epsilon, epsilon_greedy, target_update_due
+from pamerge.policies import QMIXPolicy
+from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, target_update_due
 from pamerge.replay import ReplayBuffer
+from pamerge.runner import rollout
+from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed, validation_seeds
+from pamerge.validation import BEST_RULE, VALIDATION_COLUMNS, better, read_csv, validate, write_csv
 
 __all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
-
-TRAIN_SEED_LIMIT = 1_000_000_000
-"""Training scenarios use seeds below this; held-out evaluation seeds start here."""
 
 CSV_COLUMNS = ("episode", "episode_seed", *METRIC_NAMES, "epsilon", "loss", "updates", "wall_time")
 
@@ -46,25 +49,11 @@ class TrainingDiverged(RuntimeError):
     """The loss became NaN or infinite; the last good checkpoint is kept."""
 
 
-def episode_seed(run_seed: int, episode: int) -> int:
-    """The scenario seed of training episode ``episode`` of run ``run_seed`` (in ``[0, TRAIN_SEED_LIMIT)``)."""
-    return int(np.random.SeedSequence([run_seed, episode]).generate_state(1)[0]) % TRAIN_SEED_LIMIT
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
-            w.writeheader()
-            w.writerows(rows)
-    atomic_write(path, write)
-
-
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as fh:
-        return [dict(r) for r in csv.DictReader(fh)]
+def _policy_payload(algo: str, preset: Preset, seed: int, learner: QMixLearner, episodes: int,
+                    **extra: Any) -> dict[str, Any]:
+    """What ``policy.pt`` and ``best.pt`` hold: weights, preset, algorithm, and where they came from."""
+    return {"algo": algo, "preset": preset.to_dict(), "seed": seed, "episodes": episodes,
+            "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(), **extra}
 
 
 def _load_replay(path: Path) -> ReplayBuffer:
@@ -85,10 +74,8 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     ``resume=True`` continues the run in ``out`` from its last checkpoint: the continuation is the one an
     uninterrupted run would have produced. Raises :class:`TrainingDiverged` on a NaN loss.
     """
-    if algo not in ALGOS:
-        raise ValueError(f"algo = {algo!r} is invalid: choose one of {list(ALGOS)}")
-    if not isinstance(seed, int) or not 0 <= seed < 2**31:
-        raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
+    algorithm = get_algorithm(algo)
+    seed = check_seed(seed)
     out = Path(out)
     sc, tc = preset.scenario, preset.train
     total = episodes if episodes is not None else tc.episodes
@@ -100,9 +87,9 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)                  # exploration and replay sampling
-    learner = QMixLearner(sc, preset.model, tc, attention=algo == "pa-qmix")
-    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window)
-    start, total_steps, rows = 0, 0, []
+    learner = QMixLearner(sc, preset.model, tc, attention=algorithm.attention)
+    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
+    start, total_steps, rows, val_rows, best, elapsed = 0, 0, [], [], None, 0.0
     ckpt_path = out / "checkpoint.pt"
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
     if resume:
@@ -118,14 +105,21 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         rng.bit_generator.state = json.loads(ck["numpy_rng"])
         torch.set_rng_state(ck["torch_rng"])
         start, total_steps = int(ck["episode"]), int(ck["total_steps"])
-        rows = [r for r in _read_csv(out / "metrics.csv") if int(r["episode"]) < start]
+        rows = [r for r in read_csv(out / "metrics.csv") if int(r["episode"]) < start]
+        val_rows = [r for r in read_csv(out / "validation.csv") if int(r["episode"]) <= start]
+        best = ck.get("best")
+        elapsed = float(rows[-1]["wall_time"]) if rows else 0.0
     else:
         if ckpt_path.exists():
             raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose a new --out")
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
     env = MergeEnv(sc, preset.reward, backend, seed=seed)
-    t_start = time.perf_counter()
+    actor = EpsilonGreedyActor(learner, rng)
+    greedy = QMIXPolicy(learner.agent, algo, preset)        # validation: ε = 0, draws nothing from rng
+    learner.agent.train()
+    val_seeds = validation_seeds(tc.validation_episodes)
+    t_start = time.perf_counter() - elapsed                   # wall_time continues across --resume
 
     def checkpoint(next_episode: int) -> None:
         name = f"replay-e{next_episode}.npz"
@@ -136,12 +130,12 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         save_checkpoint(ckpt_path, {
             "algo": algo, "preset": preset.to_dict(), "config": config, "episode": next_episode,
             "total_steps": total_steps, "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(),
-            "learner": learner.state_dict(), "replay_file": name,
+            "learner": learner.state_dict(), "replay_file": name, "best": best,
             "numpy_rng": json.dumps(rng.bit_generator.state), "torch_rng": torch.get_rng_state()})
         for old in out.glob("replay-e*.npz"):
             if old.name != name:
                 old.unlink()
-        _write_csv(out / "metrics.csv", rows)
+        write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
 
     # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
     # thread count makes a seed give the same numbers on every machine (reductions depend on it).
@@ -151,19 +145,16 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     try:
         for ep in bar:
             # -- one episode ------------------------------------------------------------------------
-            eps = epsilon(ep, tc)
+            eps = actor.epsilon = epsilon(ep, tc)
             ep_seed = episode_seed(seed, ep)
-            env.reset(seed=ep_seed)
-            j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
             losses: list[float] = []
-            while env.agents:
-                acts = epsilon_greedy(learner.q_values(env.obs_array), env.alive, eps, rng)   # (N,)
-                _, rewards, _, _, _ = env.step(env.actions_from_slots(acts))
-                reward = next(iter(rewards.values()))
-                # Terminal (no bootstrap): a collision, or every vehicle gone before the time limit.
-                done = env.snapshot.n_collisions > 0 or (not env.agents and env.t < sc.max_steps)
-                replay.set_outcome(j, np.maximum(acts, 0), reward, done)
-                j = replay.add_record(ep, env.t, env.history.data[:, -1], env.front, env.opposite, env.alive)
+            j = -1
+            for step in rollout(env, actor, ep_seed):
+                if j < 0:
+                    j = replay.add(ep, step.state)
+                # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
+                replay.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
+                j = replay.add(ep, step.next)
                 total_steps += 1
                 # -- learn ------------------------------------------------------------------------
                 if total_steps % tc.update_every == 0 and replay.n_transitions >= max(tc.learning_starts, 1):
@@ -182,15 +173,23 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
                          "loss": float(np.mean(losses)) if losses else float("nan"), "updates": len(losses),
                          "wall_time": round(time.perf_counter() - t_start, 3)})
             bar.set_postfix(reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}")
+            # -- validation: the greedy policy on fixed scenarios; keep the best ----------------------
+            if val_seeds and ((ep + 1) % tc.validate_every == 0 or ep + 1 == total):
+                row = validate(env, greedy, val_seeds, ep + 1)
+                learner.agent.train()
+                val_rows.append(row)
+                write_csv(out / "validation.csv", VALIDATION_COLUMNS, val_rows)
+                if better(row, best):
+                    best = {"episode": ep + 1, "collisions": row["collisions"], "reward": row["reward"]}
+                    save_checkpoint(out / "best.pt", _policy_payload(algo, preset, seed, learner, ep + 1,
+                                                                     kind="best", rule=BEST_RULE, validation=row))
             if (ep + 1) % tc.checkpoint_every == 0 or ep + 1 == total:
                 checkpoint(ep + 1)
             else:
-                _write_csv(out / "metrics.csv", rows)
+                write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
     finally:
         env.close()
         bar.close()
         torch.set_num_threads(threads)
-    save_checkpoint(out / "policy.pt", {"algo": algo, "preset": preset.to_dict(), "seed": seed,
-                                        "episodes": total, "agent": learner.agent.state_dict(),
-                                        "mixer": learner.mixer.state_dict()})
+    save_checkpoint(out / "policy.pt", _policy_payload(algo, preset, seed, learner, total, kind="final"))
     return out
