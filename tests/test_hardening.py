@@ -78,9 +78,11 @@ ENV_CASES = [
 def test_bad_env_input_is_refused_and_changes_nothing(env: MergeEnv, call: Callable, error: type, match: str) -> None:
     env.reset(seed=3)
     before = (env.episode_seed, env.t, list(env.agents), env.obs_array.copy(), env.episode_metrics())
+    last = env.last_transition
     with pytest.raises(error) as info:
         call(env)
     assert match in str(info.value) and "\n" not in str(info.value)
+    assert env.last_transition is last
     assert (env.episode_seed, env.t, list(env.agents)) == before[:3]     # nothing moved, nothing reset
     np.testing.assert_array_equal(env.obs_array, before[3])
     assert env.episode_metrics() == before[4]
@@ -279,6 +281,8 @@ def test_step_after_the_end_raises_and_counts_nothing(env: MergeEnv) -> None:
     for _ in range(3):
         with pytest.raises(RuntimeError, match=r"^episode over: call reset\(\)$"):
             env.step({})
+        with pytest.raises(RuntimeError, match=r"^episode over: call reset\(\)$"):
+            env.step_slots(np.full(TINY.n_vehicles, KEEP))
     assert env.t == t <= TINY.max_steps and env.episode_metrics() == metrics
     env.reset(seed=4)                                                   # and reset() starts a new one
     env.step({a: KEEP for a in env.agents})
