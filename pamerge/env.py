@@ -449,12 +449,13 @@ class MergeEnv(ParallelEnv):
         """Numbers only: slots (-1 for none), the alive flag and the terms, one flat dict per agent."""
         named = {f"r_{t}": float(terms[t]) for t in TERMS}
         alive = set(self.agents)
+        present = self.snapshot.present                   # an absent slot's neighbour arrays mean nothing
+        front = np.where(present, self.front, NONE).tolist()        # (N,) python ints: one conversion per step
+        opposite = np.where(present, self.opposite, NONE).tolist()
         out = {}
         for a in keys:
             i = self._slot[a]
-            present = bool(self.snapshot.present[i])  # an absent slot's neighbour arrays mean nothing
-            out[a] = {"slot": i, "front": int(self.front[i]) if present else NONE,
-                      "opposite": int(self.opposite[i]) if present else NONE, "alive": a in alive, **named}
+            out[a] = {"slot": i, "front": front[i], "opposite": opposite[i], "alive": a in alive, **named}
         return out
 
     def _padded_step(self, keys: list[str], r: float, terminated: dict[str, bool], truncated: dict[str, bool],
