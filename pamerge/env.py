@@ -47,6 +47,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from pamerge.config import BACKENDS, RewardWeights, ScenarioConfig
+from pamerge.env_checks import check_init, check_vehicles, dict_actions, short, slot_actions
 from pamerge.metrics import EpisodeMetrics
 from pamerge.observation import NONE, KinematicHistory, information_states, neighbours
 from pamerge.reward import TERMS, reward_terms, total_reward
@@ -65,11 +66,6 @@ def info_terms(info: Mapping[str, Any]) -> dict[str, float]:
     return {t: float(info[f"r_{t}"]) for t in TERMS}
 
 
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
 def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, connection: str = "libsumo") -> Simulator:
     """The simulator for ``backend`` (``"sumo"`` or ``"highway"``); the one place a name becomes a class."""
     if backend == "sumo":
@@ -85,17 +81,6 @@ def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, conn
     raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
 
 
-def _action_index(act: Any, n: int, agent: str) -> int:
-    """One agent's action as an index in ``[0, n)``: Python or numpy integers (0-d arrays included),
-    never floats or bools (``4.7`` or ``True`` would otherwise be truncated silently)."""
-    given = act
-    if isinstance(act, np.ndarray) and act.shape == ():
-        act = act[()]  # the numpy scalar, whose type tells int from float and bool
-    if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
-        raise ValueError(f"action {_short(given)} for {agent} is invalid: must be an integer in [0, {n})")
-    return int(act)
-
-
 class MergeEnv(ParallelEnv):
     """The multi-agent highway merge (see the module docstring)."""
 
@@ -109,7 +94,7 @@ class MergeEnv(ParallelEnv):
         :class:`~pamerge.sim.Simulator` instead (its ``cfg`` must be ``scenario``; ``backend`` then only
         labels it). The env owns either and stops it in :meth:`close`. ``pad_absent``: see the module
         docstring (every agent in every dict, for TorchRL)."""
-        self._check_init(scenario, reward, seed, pad_absent)
+        check_init(scenario, reward, seed, pad_absent)
         if backend not in BACKENDS:
             raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
         if simulator is not None and scenario is not None and getattr(simulator, "cfg", scenario) != scenario:
@@ -203,7 +188,7 @@ class MergeEnv(ParallelEnv):
         The PettingZoo face of :meth:`step_slots`: agent names in, per-agent dicts out.
         """
         self._check_running("step")
-        slots = self._slot_actions(actions)
+        slots = dict_actions(actions, self.scenario, self.controller, self.possible_agents)
         before = list(self.agents)
         tr = self.step_slots(slots)
         keys = before + [a for a in self._alive_names() if a not in before]
@@ -225,7 +210,7 @@ class MergeEnv(ParallelEnv):
         :attr:`last_transition`); ``agents`` is updated as :meth:`step` does.
         """
         self._check_running("step_slots")
-        accel = self._accelerations(self._check_slot_actions(actions))
+        accel = self._accelerations(slot_actions(actions, self.scenario, self.controller))
         self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
         terms, collisions = self._advance(accel)
         if collisions == 0 and self.t < self.scenario.max_steps:
@@ -282,30 +267,17 @@ class MergeEnv(ParallelEnv):
         return self.metrics.as_dict()
 
     # -- internals ---------------------------------------------------------------------------------
-    @staticmethod
-    def _check_init(scenario: Any, reward: Any, seed: Any, pad_absent: Any) -> None:
-        """Clear errors for arguments of the wrong kind (a Preset where a ScenarioConfig belongs, ...)."""
-        for name, value, kind in (("scenario", scenario, ScenarioConfig), ("reward", reward, RewardWeights)):
-            if value is not None and not isinstance(value, kind):
-                hint = (f"; a Preset holds both: MergeEnv(preset.scenario, preset.reward) or "
-                        f"pamerge.make_env(backend, preset_name)") if hasattr(value, "scenario") else ""
-                raise ValueError(f"{name} = {type(value).__name__} is invalid: must be a "
-                                 f"pamerge.config.{kind.__name__} or None{hint}")
-        check_seed(seed, "seed")
-        if not isinstance(pad_absent, bool):
-            raise ValueError(f"pad_absent = {pad_absent!r} is invalid: must be True or False")
-
     def _reset_args(self, seed: Any, options: Any) -> tuple[int, list[VehicleSpec] | None]:
         """Check ``reset``'s arguments without changing any state; the episode seed and hand-built vehicles."""
         if options is not None and not isinstance(options, Mapping):
-            raise ValueError(f"options = {_short(options)} is invalid: must be None or a dict, "
+            raise ValueError(f"options = {short(options)} is invalid: must be None or a dict, "
                              f"e.g. {{'vehicles': [VehicleSpec, ...]}}")
         options = dict(options or {})
         unknown = sorted(set(options) - {"vehicles"}, key=str)
         if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
             warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
                           stacklevel=3)
-        vehicles = self._check_vehicles(options["vehicles"]) if options.get("vehicles") is not None else None
+        vehicles = check_vehicles(self.scenario, options["vehicles"]) if options.get("vehicles") is not None else None
         if seed is None:  # drawn last, so that a refused reset does not advance the seed sequence
             return int(self._seeds.integers(0, 2**31 - 1)), vehicles
         return check_seed(seed, "seed"), vehicles
@@ -323,61 +295,6 @@ class MergeEnv(ParallelEnv):
                           f"{self.scenario.max_steps} steps ({self.scenario.max_steps * self.scenario.step_length:g} s; "
                           f"first departure at {first:g} s); step() will raise. Raise ScenarioConfig.max_steps",
                           RuntimeWarning, stacklevel=3)
-
-    def _check_vehicles(self, vehicles: Any) -> list[VehicleSpec]:
-        """Hand-built vehicles for ``reset(options={"vehicles": ...})``: one valid spec per slot."""
-        cfg = self.scenario
-        if not isinstance(vehicles, (list, tuple)) or not all(isinstance(v, VehicleSpec) for v in vehicles):
-            raise ValueError(f"options['vehicles'] = {_short(vehicles)} is invalid: must be a list of "
-                             f"pamerge.scenario.VehicleSpec")
-        specs = sorted(vehicles, key=lambda v: v.slot)
-        if [v.slot for v in specs] != list(range(cfg.n_vehicles)):
-            raise ValueError(f"options['vehicles'] must hold one VehicleSpec per slot 0..{cfg.n_vehicles - 1} "
-                             f"(ScenarioConfig.n_vehicles), got slots {[v.slot for v in specs]}")
-        for v in specs:
-            lanes = cfg.highway_lanes if v.route == "HW" else 1
-            if v.route not in ("HW", "M") or not 0 <= v.lane < lanes:
-                raise ValueError(f"{v}: route must be 'HW' (lane 0..{cfg.highway_lanes - 1}) or 'M' (lane 0)")
-            if not (0.0 <= v.depart and 0.0 <= v.speed <= cfg.v_max and v.length == cfg.vehicle_length):
-                raise ValueError(f"{v}: needs depart >= 0 s, speed in [0, v_max = {cfg.v_max}] m/s and "
-                                 f"length = ScenarioConfig.vehicle_length = {cfg.vehicle_length} m")
-        return specs
-
-    def _slot_actions(self, actions: Any) -> np.ndarray | None:
-        """A PettingZoo actions dict as an ``(N,)`` slot array (-1: no command); checks every entry."""
-        if not isinstance(actions, dict):
-            raise ValueError(f"actions must be a dict {{agent: action index}}, got {type(actions).__name__} "
-                             f"{actions!r:.60}")
-        if self.controller == "idm":
-            if actions:
-                raise ValueError("controller='idm' drives every vehicle itself: pass an empty actions dict")
-            return None
-        n = self.scenario.n_actions
-        out = np.full(self.scenario.n_vehicles, -1, dtype=np.int64)
-        for agent, act in actions.items():
-            if agent not in self._slot:
-                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
-            if not (type(act) is int and 0 <= act < n):  # the common case, checked first because it is cheap
-                act = _action_index(act, n, agent)
-            out[self._slot[agent]] = act
-        return out
-
-    def _check_slot_actions(self, actions: Any) -> np.ndarray | None:
-        """Validate a :meth:`step_slots` input: ``None`` or an ``(N,)`` integer array in ``[-1, n_actions)``."""
-        if actions is None:
-            return None
-        arr = np.asarray(actions)
-        n, n_slots = self.scenario.n_actions, self.scenario.n_vehicles
-        if arr.shape != (n_slots,) or not np.issubdtype(arr.dtype, np.integer):
-            raise ValueError(f"actions must be an ({n_slots},) integer array (one action index per slot, -1 for "
-                             f"none); got shape {arr.shape} dtype {arr.dtype}")
-        if arr.min(initial=-1) < -1 or arr.max(initial=-1) >= n:
-            raise ValueError(f"actions {arr.tolist()} are invalid: each must be -1 (none) or in [0, {n})")
-        if self.controller == "idm":
-            if (arr >= 0).any():
-                raise ValueError("controller='idm' drives every vehicle itself: pass actions=None (or all -1)")
-            return None
-        return arr
 
     def _accelerations(self, actions: np.ndarray | None) -> dict[int, float]:
         """Commanded accelerations of the agents in the network, by slot (no command: keep the speed)."""
