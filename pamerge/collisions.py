@@ -112,13 +112,15 @@ def evaluate_with_causes(specs: Sequence[Any], preset: Any, episodes: int, backe
     from tqdm.auto import tqdm
 
     from pamerge.env import MergeEnv
-    from pamerge.evaluate import eval_seeds, run_episode, summarise
+    from pamerge.evaluate import summarise
+    from pamerge.runner import run_episode
+    from pamerge.seeds import eval_seeds
 
     seeds = eval_seeds(episodes)
     rows: dict[str, list[dict]] = {}
     with tqdm(total=len(specs) * len(seeds), disable=not progress, desc=f"evaluate ({backend})") as bar:
         for spec in specs:
-            policy = spec.build(seed=0)
+            policy = spec.build(seed=0, n_actions=preset.scenario.n_actions)
             env = MergeEnv(preset.scenario, preset.reward, backend, controller=policy.controller)
             try:
                 for s in seeds:
@@ -142,7 +144,7 @@ def classify_rows(rows: Sequence[dict], preset: Any, backend: str, policy_of: Ca
     a re-run whose collision count differs from the row's raises ``RuntimeError``.
     """
     from pamerge.env import MergeEnv
-    from pamerge.evaluate import run_episode
+    from pamerge.runner import run_episode
 
     out, envs = [], {}
     try:

@@ -8,8 +8,18 @@ departure) the env advances the simulation by itself, so ``agents`` is empty onl
 
 Each agent's action is an index into ``ScenarioConfig.accelerations`` (``Discrete(9)``), applied exactly
 for one step (clipped only so the speed stays in ``[0, v_max]``). An agent missing from the actions dict
-keeps its speed (0 m/s^2). Each agent receives the team reward r(t); ``infos[agent]`` holds its
-``front`` and ``opposite`` vehicles (agent names or None), its ``slot`` and the reward ``terms``.
+keeps its speed (0 m/s^2). Each agent receives the team reward r(t). ``infos[agent]`` holds numbers only
+(so array-level clients such as TorchRL can stack them): its ``slot``, the slots of its ``front`` and
+``opposite`` vehicles (-1 for none; :meth:`MergeEnv.agent_name` turns a slot into a name), ``alive``
+(still in ``agents`` after this step) and the 8 weighted reward terms as ``r_<term>`` (:func:`info_terms`).
+``step()`` after the episode has ended raises ``RuntimeError``: call ``reset()``.
+
+``pad_absent=True`` is for fixed-agent clients (TorchRL's ``PettingZooWrapper``, BenchMARL): every
+dict then holds every possible agent from ``reset`` on; an absent agent (not departed yet, or gone) has
+a zero observation, ``alive = False``, the team reward, and is done once it has left (or when the
+episode ends). ``agents`` still lists only the vehicles in the network, and actions for other agents
+are checked but not applied (such clients send one for every slot).
+
 
 :meth:`episode_metrics` covers the transitions made by :meth:`step` (from the state ``reset`` returns
 on), so its ``reward`` is the return the agents received.
@@ -18,7 +28,8 @@ on), so its ``reward`` is the return the agents received.
 hand-built ones (tests, lessons); without it the seed's Table II draw is used.
 
 For learning code: :meth:`state` is the mixer's global state, :attr:`obs_array` the ``(N, obs_dim)``
-information states and :attr:`alive` the ``(N,)`` mask of slots in the network.
+information states, :attr:`alive` the ``(N,)`` mask of slots in the network and :attr:`state_space` the
+``Box`` of :meth:`state`.
 
 ``controller="idm"`` runs the IDM baseline: the simulator drives every vehicle, actions must be empty,
 and every quantity (reward terms, metrics) is measured exactly as for a learned policy.
@@ -28,22 +39,31 @@ from __future__ import annotations
 
 import functools
 import warnings
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Callable
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from pamerge.config import BACKENDS, RewardWeights, ScenarioConfig
+from pamerge.env_checks import check_init, check_vehicles, dict_actions, short, slot_actions
 from pamerge.metrics import EpisodeMetrics
 from pamerge.observation import NONE, KinematicHistory, information_states, neighbours
 from pamerge.reward import TERMS, reward_terms, total_reward
 from pamerge.scenario import VehicleSpec, agent_name, sample_vehicles
+from pamerge.seeds import check_seed
 from pamerge.sim import Simulator, Snapshot
+from pamerge.transition import Transition
 
-__all__ = ["MergeEnv", "CONTROLLERS"]
+__all__ = ["MergeEnv", "CONTROLLERS", "info_terms"]
 
 CONTROLLERS = ("rl", "idm")
+
+
+def info_terms(info: Mapping[str, Any]) -> dict[str, float]:
+    """The named reward terms ``{term: value}`` (order of :data:`pamerge.reward.TERMS`) of one agent's info."""
+    return {t: float(info[f"r_{t}"]) for t in TERMS}
 
 
 def make_simulator(cfg: ScenarioConfig, backend: str, *, gui: bool = False, connection: str = "libsumo") -> Simulator:
@@ -74,12 +94,20 @@ class MergeEnv(ParallelEnv):
 
     def __init__(self, scenario: ScenarioConfig | None = None, reward: RewardWeights | None = None,
                  backend: str = "sumo", *, controller: str = "rl", gui: bool = False,
-                 connection: str = "libsumo", seed: int = 0) -> None:
+                 connection: str = "libsumo", seed: int = 0, simulator: Simulator | None = None,
+                 pad_absent: bool = False) -> None:
+        """``backend`` names the simulator (the user-facing way); ``simulator`` passes a ready
+        :class:`~pamerge.sim.Simulator` instead (its ``cfg`` must be ``scenario``; ``backend`` then only
+        labels it). The env owns either and stops it in :meth:`close`. ``pad_absent``: see the module
+        docstring (every agent in every dict, for TorchRL)."""
+        check_init(scenario, reward, seed, pad_absent)
         if backend not in BACKENDS:
             raise ValueError(f"backend = {backend!r} is invalid: choose one of {list(BACKENDS)}")
+        if simulator is not None and scenario is not None and getattr(simulator, "cfg", scenario) != scenario:
+            raise ValueError("simulator.cfg differs from scenario: build the simulator from the same ScenarioConfig")
         if controller not in CONTROLLERS:
             raise ValueError(f"controller = {controller!r} is invalid: choose one of {list(CONTROLLERS)}")
-        self.scenario = scenario or ScenarioConfig()
+        self.scenario = scenario or getattr(simulator, "cfg", None) or ScenarioConfig()
         self.weights = reward or RewardWeights()
         self.backend, self.controller = backend, controller
         self.render_mode = None
@@ -87,10 +115,13 @@ class MergeEnv(ParallelEnv):
         self.possible_agents = [agent_name(i) for i in range(cfg.n_vehicles)]
         self._slot = {a: i for i, a in enumerate(self.possible_agents)}
         self._obs_space = spaces.Box(-np.inf, np.inf, shape=(cfg.obs_dim,), dtype=np.float32)
+        self.state_space = spaces.Box(-np.inf, np.inf, shape=(cfg.state_dim,), dtype=np.float32)
+        """The ``Box((N * obs_dim,))`` float32 space of :meth:`state` (PettingZoo's ``state_test``)."""
+        self.pad_absent = pad_absent
         self._act_space = spaces.Discrete(cfg.n_actions)
         self._acc = np.asarray(cfg.accelerations, dtype=float)
         self._keep_speed = int(np.argmin(np.abs(self._acc)))
-        self.sim = make_simulator(cfg, backend, gui=gui, connection=connection)
+        self.sim = simulator if simulator is not None else make_simulator(cfg, backend, gui=gui, connection=connection)
         self._seeds = np.random.default_rng(seed)
         self.history = KinematicHistory(cfg.n_vehicles, cfg.window)
         self.agents: list[str] = []
@@ -107,6 +138,12 @@ class MergeEnv(ParallelEnv):
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
         self._driven = np.ones(cfg.n_vehicles, dtype=bool)  # every vehicle is an agent (or IDM-driven)
         self._arrived = np.zeros(cfg.n_vehicles, dtype=bool)  # arrived during the current step() call
+        self.snapshot_hooks: list[Callable[[Snapshot], None]] = []
+        """Called with every simulation step's :class:`~pamerge.sim.Snapshot` inside ``step``/``step_slots``
+        (fast-forwarded steps included, the steps ``reset`` runs before the first departure not): a
+        public per-step observer, e.g. to recompute the reward terms under other weights."""
+        self.last_transition: Transition | None = None
+        """What the last ``reset``/``step`` produced, as a slot-indexed :class:`~pamerge.transition.Transition`."""
 
     # -- spaces ------------------------------------------------------------------------------------
     @functools.lru_cache(maxsize=None)
@@ -126,21 +163,10 @@ class MergeEnv(ParallelEnv):
         ``options={"vehicles": [VehicleSpec, ...]}`` replaces the sampled vehicles by hand-built ones
         (one per slot ``0..N-1``), for tests and lessons that need known positions and speeds.
         """
-        if seed is None:
-            seed = int(self._seeds.integers(0, 2**31 - 1))
-        elif not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**31:
-            raise ValueError(f"seed = {seed!r} is invalid: must be an integer in [0, 2**31)")
-        options = dict(options or {})
-        unknown = sorted(set(options) - {"vehicles"})
-        if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
-            warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
-                          stacklevel=2)
-        self.episode_seed = int(seed)
+        seed, vehicles = self._reset_args(seed, options)  # every check first: a bad reset changes nothing
+        self.episode_seed = seed
         cfg = self.scenario
-        if options.get("vehicles") is not None:
-            self.vehicles = self._check_vehicles(options["vehicles"])
-        else:
-            self.vehicles = sample_vehicles(cfg, np.random.default_rng(self.episode_seed))
+        self.vehicles = vehicles if vehicles is not None else sample_vehicles(cfg, np.random.default_rng(seed))
         self.snapshot = self.sim.start(self.vehicles, self.episode_seed, controlled=self.controller == "rl")
         self.history.reset()
         self.t = 0
@@ -149,42 +175,64 @@ class MergeEnv(ParallelEnv):
         self._finished[:] = False
         self.agents = []
         self._seen = np.zeros(cfg.n_vehicles, dtype=bool)
-        self._advance_while_empty({})
+        self._advance_while_empty(self._zero_terms(), hooks=False)
         # The steps run before the first vehicle appears are part of the initial state, not of any
         # transition an agent is rewarded for: the episode metrics start from the state returned here,
         # so metrics["reward"] is the sum of the rewards step() returns.
         self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
         self._observe()
         self.agents = self._alive_names()
-        return self._obs_dict(self.agents), self._info_dict(self.agents, self._zero_terms())
+        over = not self.agents   # max_steps ran out before the first departure
+        self._transition(self._zero_terms(), 0, terminated=False, truncated=over)
+        self._warn_if_over_at_reset()
+        keys = list(self.possible_agents) if self.pad_absent else self.agents
+        return self._obs_dict(keys), self._info_dict(keys, self._zero_terms())
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        """Apply one action per agent for one step; see the module docstring for the rules."""
-        if self.episode_seed is None:
-            raise RuntimeError("call reset() before step()")
-        accel = self._accelerations(actions)
+        """Apply one action per agent for one step; see the module docstring for the rules.
+
+        The PettingZoo face of :meth:`step_slots`: agent names in, per-agent dicts out.
+        """
+        self._check_running("step")
+        slots = dict_actions(actions, self.scenario, self.controller, self.possible_agents)
         before = list(self.agents)
-        self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
-        terms = self._advance(accel)
-        done_episode = terms["__collision"] > 0 or self.t >= self.scenario.max_steps
-        if not done_episode:
-            terms = self._advance_while_empty(terms)
-            done_episode = self.t >= self.scenario.max_steps
-        collided = terms.pop("__collision") > 0
-        self._observe()
+        tr = self.step_slots(slots)
         keys = before + [a for a in self._alive_names() if a not in before]
-        r = total_reward(terms)
         # Not snapshot.arrived: a vehicle that arrived before a fast-forward is not in the last snapshot's flags.
-        terminated = {a: bool(collided or self._arrived[self._slot[a]]) for a in keys}
+        collided = tr.collisions > 0
+        terminated = {a: bool(collided or tr.arrived[self._slot[a]]) for a in keys}
         truncated = {a: bool(self.t >= self.scenario.max_steps and not terminated[a]) for a in keys}
-        if collided or done_episode:
+        r = tr.reward
+        if self.pad_absent:
+            return self._padded_step(keys, r, terminated, truncated, tr.terms, collided)
+        return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, tr.terms))
+
+    def step_slots(self, actions: np.ndarray | None = None) -> Transition:
+        """One step from an ``(N,)`` int array of action indices by slot; the array-level step.
+
+        ``actions[i] = -1`` (or a slot that is not an agent now) means no command: the vehicle keeps
+        its speed. ``None`` is the same as all -1 (and the only input ``controller="idm"`` accepts,
+        besides all -1). Returns the :class:`~pamerge.transition.Transition` (also kept in
+        :attr:`last_transition`); ``agents`` is updated as :meth:`step` does.
+        """
+        self._check_running("step_slots")
+        accel = self._accelerations(slot_actions(actions, self.scenario, self.controller))
+        self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
+        terms, collisions = self._advance(accel)
+        if collisions == 0 and self.t < self.scenario.max_steps:
+            collisions = self._advance_while_empty(terms)
+        self._observe()
+        collided = collisions > 0
+        if collided or self.t >= self.scenario.max_steps:
             self.agents = []
-        else:
-            self.agents = [a for a in keys if not (terminated[a] or truncated[a])]
-        for a in keys:
-            if terminated[a] or truncated[a]:
-                self._finished[self._slot[a]] = True
-        return (self._obs_dict(keys), {a: r for a in keys}, terminated, truncated, self._info_dict(keys, terms))
+        else:   # arrived vehicles leave; the episode is over once nobody is left and nobody is to come
+            self._finished |= self._arrived
+            alive = self._alive_names()
+            stay = [a for a in self.agents if self.alive[self._slot[a]]]       # PettingZoo order: order
+            self.agents = stay + [a for a in alive if a not in stay]          # of appearance
+        over = not self.agents
+        terminated = collided or (over and self.t < self.scenario.max_steps)
+        return self._transition(terms, collisions, terminated=terminated, truncated=over and not terminated)
 
     def actions_from_slots(self, per_slot: np.ndarray) -> dict[str, int]:
         """The actions dict for ``env.agents`` from an ``(N,)`` array indexed by slot (learning code's layout)."""
@@ -194,12 +242,30 @@ class MergeEnv(ParallelEnv):
         """The fixed slot (index in ``0..N-1``) of ``agent``."""
         return self._slot[agent]
 
+    def agent_name(self, slot: int) -> str | None:
+        """The agent in ``slot`` (as the ints in ``infos``: ``front``, ``opposite``); None for -1 (no vehicle)."""
+        if isinstance(slot, (bool, np.bool_)) or not isinstance(slot, (int, np.integer)) or \
+                not -1 <= slot < len(self.possible_agents):
+            raise ValueError(f"slot = {slot!r} is invalid: must be an integer in [-1, {len(self.possible_agents)})")
+        return None if slot == NONE else self.possible_agents[slot]
+
+    def neighbour_names(self, agent: str) -> tuple[str | None, str | None]:
+        """``(front, opposite)`` of ``agent`` now, as agent names (None where there is none)."""
+        if agent not in self._slot:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
+        i = self._slot[agent]
+        return self.agent_name(int(self.front[i])), self.agent_name(int(self.opposite[i]))
+
     def state(self) -> np.ndarray:
         """The mixer's global state: all N slots' information states, concatenated (zeros when absent)."""
         return self.obs_array.reshape(-1).copy()
 
+    def lane_shapes(self) -> dict[str, np.ndarray]:
+        """Centre lines of all lanes, ``{lane_id: (P, 2) array of x, y}`` in m (for drawing and recording)."""
+        return self.sim.lane_shapes()
+
     def close(self) -> None:
-        """Stop the simulator."""
+        """Stop the simulator and remove its temporary files."""
         self.sim.close()
 
     def episode_metrics(self) -> dict[str, float]:
@@ -207,78 +273,93 @@ class MergeEnv(ParallelEnv):
         return self.metrics.as_dict()
 
     # -- internals ---------------------------------------------------------------------------------
-    def _check_vehicles(self, vehicles: Any) -> list[VehicleSpec]:
-        """Hand-built vehicles for ``reset(options={"vehicles": ...})``: one valid spec per slot."""
-        cfg = self.scenario
-        specs = sorted(vehicles, key=lambda v: getattr(v, "slot", -1))
-        if not all(isinstance(v, VehicleSpec) for v in specs):
-            raise ValueError("options['vehicles'] must be a list of pamerge.scenario.VehicleSpec")
-        if [v.slot for v in specs] != list(range(cfg.n_vehicles)):
-            raise ValueError(f"options['vehicles'] must hold one VehicleSpec per slot 0..{cfg.n_vehicles - 1} "
-                             f"(ScenarioConfig.n_vehicles), got slots {[v.slot for v in specs]}")
-        for v in specs:
-            lanes = cfg.highway_lanes if v.route == "HW" else 1
-            if v.route not in ("HW", "M") or not 0 <= v.lane < lanes:
-                raise ValueError(f"{v}: route must be 'HW' (lane 0..{cfg.highway_lanes - 1}) or 'M' (lane 0)")
-            if not (0.0 <= v.depart and 0.0 <= v.speed <= cfg.v_max and v.length == cfg.vehicle_length):
-                raise ValueError(f"{v}: needs depart >= 0 s, speed in [0, v_max = {cfg.v_max}] m/s and "
-                                 f"length = ScenarioConfig.vehicle_length = {cfg.vehicle_length} m")
-        return specs
+    def _reset_args(self, seed: Any, options: Any) -> tuple[int, list[VehicleSpec] | None]:
+        """Check ``reset``'s arguments without changing any state; the episode seed and hand-built vehicles."""
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(f"options = {short(options)} is invalid: must be None or a dict, "
+                             f"e.g. {{'vehicles': [VehicleSpec, ...]}}")
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"vehicles"}, key=str)
+        if unknown:  # a warning, not an error: PettingZoo's API test passes an arbitrary options dict
+            warnings.warn(f"reset options {unknown} are unknown and ignored; the only option is 'vehicles'",
+                          stacklevel=3)
+        vehicles = check_vehicles(self.scenario, options["vehicles"]) if options.get("vehicles") is not None else None
+        if seed is None:  # drawn last, so that a refused reset does not advance the seed sequence
+            return int(self._seeds.integers(0, 2**31 - 1)), vehicles
+        return check_seed(seed, "seed"), vehicles
 
-    def _accelerations(self, actions: dict[str, Any]) -> dict[int, float]:
-        if self.controller == "idm":
-            if actions:
-                raise ValueError("controller='idm' drives every vehicle itself: pass an empty actions dict")
-            return {}
-        n = self.scenario.n_actions
-        for agent, act in actions.items():
-            if agent not in self._slot:
-                raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents[0]}..{self.possible_agents[-1]}")
-            if type(act) is int and 0 <= act < n:  # the common case, checked first because it is cheap
-                continue
-            if isinstance(act, (bool, np.bool_)) or not isinstance(act, (int, np.integer)) or not 0 <= act < n:
-                if not (isinstance(act, np.ndarray) and act.shape == () and 0 <= int(act) < n):
-                    raise ValueError(f"action {act!r} for {agent} is invalid: must be an integer in [0, {n})")
+    def _check_running(self, call: str) -> None:
+        if self.episode_seed is None:
+            raise RuntimeError(f"call reset() before {call}()")
+        if not self.agents:
+            raise RuntimeError("episode over: call reset()")
+
+    def _warn_if_over_at_reset(self) -> None:
+        if not self.agents:
+            first = min((v.depart for v in self.vehicles), default=float("nan"))
+            warnings.warn(f"the episode is over at reset(): no vehicle entered the network within max_steps = "
+                          f"{self.scenario.max_steps} steps ({self.scenario.max_steps * self.scenario.step_length:g} s; "
+                          f"first departure at {first:g} s); step() will raise. Raise ScenarioConfig.max_steps",
+                          RuntimeWarning, stacklevel=3)
+
+    def _accelerations(self, actions: np.ndarray | None) -> dict[int, float]:
+        """Commanded accelerations of the agents in the network, by slot (no command: keep the speed)."""
         agents = self.agents
-        if not agents:
+        if actions is None or not agents:
             return {}
         dt, v_max = self.scenario.step_length, self.scenario.v_max
         k = len(agents)
         slots = np.fromiter((self._slot[a] for a in agents), np.int64, k)                         # (K,)
-        index = np.fromiter((int(actions.get(a, self._keep_speed)) for a in agents), np.int64, k)  # (K,)
+        index = actions[slots]                                                                    # (K,)
+        index = np.where(index >= 0, index, self._keep_speed)
         v = self.snapshot.v[slots]                                                                # (K,) m/s
         acc = np.clip(self._acc[index], -v / dt, (v_max - v) / dt)  # m/s^2: the speed stays in [0, v_max]
         return dict(zip(slots.tolist(), acc.tolist()))
 
-    def _advance(self, accel: dict[int, float]) -> dict[str, float]:
+    def _advance(self, accel: dict[int, float], hooks: bool = True) -> tuple[dict[str, float], int]:
+        """One simulation step: its reward terms and its number of collisions."""
         snap = self.sim.step(accel)
         self.snapshot = snap
+        if hooks:
+            for hook in self.snapshot_hooks:
+                hook(snap)
         self.history.push(snap)
         self.t += 1
         terms = reward_terms(snap, self._driven, self.scenario, self.weights)
         self.metrics.add(snap, terms, total_reward(terms))
-        terms["__collision"] = snap.n_collisions
         self.alive = snap.present & ~self._finished
         self._seen |= snap.present | snap.arrived
         self._arrived |= snap.arrived
-        return terms
+        return terms, snap.n_collisions
 
-    def _advance_while_empty(self, terms: dict[str, float]) -> dict[str, float]:
-        """Step with no actions while nobody is in the network but vehicles are still to come."""
+    def _advance_while_empty(self, terms: dict[str, float], hooks: bool = True) -> int:
+        """Step with no actions while nobody is in the network but vehicles are still to come; adds the
+        steps' reward terms into ``terms`` and returns their collisions."""
+        collisions = 0
         while not self.alive.any() and not self._seen.all() and self.t < self.scenario.max_steps:
-            more = self._advance({})
+            more, collisions = self._advance({}, hooks)
             for k, val in more.items():
-                terms[k] = terms.get(k, 0.0) + val
-            if more["__collision"] > 0:
+                terms[k] += val
+            if collisions > 0:
                 break
-        return terms
+        return collisions
+
+    def _transition(self, terms: dict[str, float], collisions: int, *, terminated: bool,
+                    truncated: bool) -> Transition:
+        tr = Transition(t=self.t, frame=self.history.data[:, -1].copy(), front=self.front, opposite=self.opposite,
+                        alive=self.alive.copy(), obs=self.obs_array, reward=total_reward(terms), terms=terms,
+                        collisions=int(collisions), arrived=self._arrived.copy(), terminated=bool(terminated),
+                        truncated=bool(truncated), snapshot=self.snapshot, agents=tuple(self.agents),
+                        slots=np.fromiter((self._slot[a] for a in self.agents), np.int64, len(self.agents)))
+        self.last_transition = tr
+        return tr
 
     def _alive_names(self) -> list[str]:
         return [self.possible_agents[i] for i in np.flatnonzero(self.alive)]
 
     def _observe(self) -> None:
         self.front, self.opposite = neighbours(self.snapshot, self.scenario.merge_position)
-        self.obs_array = information_states(self.snapshot, self.history, self.front, self.opposite)
+        self.obs_array = information_states(self.history.data, self.front, self.opposite)
 
     def _obs_dict(self, keys: list[str]) -> dict[str, np.ndarray]:
         obs = self.obs_array.copy()  # one copy per step; each agent gets a row of it
@@ -288,11 +369,34 @@ class MergeEnv(ParallelEnv):
         return dict.fromkeys(TERMS, 0.0)
 
     def _info_dict(self, keys: list[str], terms: dict[str, float]) -> dict[str, dict]:
-        name = self.possible_agents
+        """Numbers only: slots (-1 for none), the alive flag and the terms, one flat dict per agent."""
+        named = {f"r_{t}": float(terms[t]) for t in TERMS}
+        alive = set(self.agents)
+        present = self.snapshot.present                   # an absent slot's neighbour arrays mean nothing
+        front = np.where(present, self.front, NONE).tolist()        # (N,) python ints: one conversion per step
+        opposite = np.where(present, self.opposite, NONE).tolist()
         out = {}
         for a in keys:
             i = self._slot[a]
-            f, o = int(self.front[i]), int(self.opposite[i])
-            out[a] = {"slot": i, "front": name[f] if f != NONE else None,
-                      "opposite": name[o] if o != NONE else None, "terms": dict(terms)}
+            out[a] = {"slot": i, "front": front[i], "opposite": opposite[i], "alive": a in alive, **named}
         return out
+
+    def _padded_step(self, keys: list[str], r: float, terminated: dict[str, bool], truncated: dict[str, bool],
+                     terms: dict[str, float], collided: bool) -> tuple[dict, dict, dict, dict, dict]:
+        """``step``'s dicts for every possible agent (``pad_absent=True``); see the module docstring."""
+        over = not self.agents
+        term, trunc = dict(terminated), dict(truncated)
+        for a in self.possible_agents:
+            if a in term:
+                continue
+            gone = bool(self._finished[self._slot[a]])  # left before this step: every such exit is an arrival
+            term[a] = gone or (over and collided)
+            trunc[a] = not gone and over and not collided   # never departed before the time limit
+            if term[a] or trunc[a]:
+                self._finished[self._slot[a]] = True
+        order = list(self.possible_agents)
+        obs = self._obs_dict(keys)
+        zero = np.zeros(self.scenario.obs_dim, dtype=np.float32)
+        obs = {a: obs[a] if a in obs else zero.copy() for a in order}
+        return (obs, dict.fromkeys(order, r), {a: term[a] for a in order}, {a: trunc[a] for a in order},
+                self._info_dict(order, terms))

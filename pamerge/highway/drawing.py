@@ -45,12 +45,14 @@ def episode_frames(env: Any, policy: Any, seed: int, every: int = 3, width: int 
         raise ValueError(f"backend {env.backend!r} cannot be drawn by highway-env: use 'highway' or 'highway-native'")
     if not isinstance(every, int) or every < 1:
         raise ValueError(f"every = {every!r} is invalid: must be an integer >= 1")
+    from pamerge.runner import rollout
+
     view = centre if centre is not None else (env.scenario.merge_position, -env.scenario.lane_width)
-    env.reset(seed=seed)
-    frames = [env.sim.render(width, height, scaling, view)]
-    while env.agents:
-        env.step(policy.act(env))
-        if env.t % every == 0 or not env.agents:
+    frames = []
+    for step in rollout(env, policy, seed):      # the one episode loop; the frame after every step
+        if not frames:
+            frames.append(env.sim.render(width, height, scaling, view))
+        elif env.t % every == 0 or step.next.done:
             frames.append(env.sim.render(width, height, scaling, view))
     return frames
 
