@@ -15,7 +15,7 @@ import math
 import multiprocessing as mp
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from pamerge.policies import Policy, make_policy
 from pamerge.train import TRAIN_SEED_LIMIT
 
 __all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "evaluate", "summarise",
-           "confidence_interval", "eval_seeds", "write_json"]
+           "confidence_interval", "paired_difference", "eval_seeds", "write_json"]
 
 EVAL_SEED_BASE = TRAIN_SEED_LIMIT
 """First held-out scenario seed."""
@@ -72,6 +72,30 @@ def confidence_interval(values: Sequence[float]) -> tuple[float, float]:
         return (float(x.mean()) if x.size else float("nan"), 0.0)
     t = _T95[x.size - 2] if x.size - 1 <= len(_T95) else 1.96
     return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def paired_difference(a: Sequence[float] | Mapping[Any, float],
+                      b: Sequence[float] | Mapping[Any, float]) -> tuple[float, float]:
+    """Mean of the per-scenario differences ``a - b`` and the half-width of its 95% t-interval.
+
+    Both policies faced the same scenarios, so the difference is taken scenario by scenario before
+    the interval: the variation the two share (some traffic is simply faster) cancels. ``a`` and
+    ``b`` are either equal-length sequences in the same scenario order, or mappings ``{scenario
+    seed: value}`` paired on their common keys.
+    """
+    if isinstance(a, Mapping) != isinstance(b, Mapping):
+        raise ValueError("paired_difference needs two sequences or two {seed: value} mappings, not one of each")
+    if isinstance(a, Mapping):
+        common = sorted(set(a) & set(b))
+        if not common:
+            raise ValueError(f"paired_difference: the two mappings share no scenario (keys {sorted(a)[:3]}... "
+                             f"and {sorted(b)[:3]}...)")
+        a, b = [a[k] for k in common], [b[k] for k in common]
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if x.ndim != 1 or x.shape != y.shape or x.size == 0:
+        raise ValueError(f"paired_difference needs two 1-D sequences of the same non-zero length; "
+                         f"got shapes {x.shape} and {y.shape}")
+    return confidence_interval(x - y)
 
 
 def run_episode(env: MergeEnv, policy: Policy, seed: int) -> dict[str, float]:

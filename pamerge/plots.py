@@ -1,4 +1,5 @@
-"""Figures like the paper's: training curves (Fig. 2) and the evaluation comparison (Fig. 3).
+"""Figures like the paper's: training curves (Fig. 2) and the evaluation comparison (Fig. 3), and
+the road with its vehicles and the links the agents attend to (:func:`draw_road`).
 
 Every function returns the matplotlib ``Figure`` and, given ``out``, also writes ``out.png`` and
 ``out.svg``. Training curves are smoothed with a trailing moving average; with several seeds the line
@@ -9,15 +10,23 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import matplotlib
 
 matplotlib.rcParams.setdefault("svg.hashsalt", "pamerge")  # reproducible SVG ids
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
 
-__all__ = ["read_metrics", "smooth", "training_curves", "evaluation_comparison", "summary_table", "save"]
+from pamerge.config import ScenarioConfig  # noqa: E402
+from pamerge.sim import ROAD_RAMP, Snapshot  # noqa: E402
+
+if TYPE_CHECKING:
+    from pamerge.env import MergeEnv
+
+__all__ = ["read_metrics", "smooth", "training_curves", "evaluation_comparison", "summary_table", "save",
+           "lane_polygon", "draw_road"]
 
 COLORS = {"pa-qmix": "#1f77b4", "vqmix": "#ff7f0e", "idm": "#2ca02c", "random": "#7f7f7f"}
 TRAIN_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
@@ -112,6 +121,86 @@ def summary_table(result: Mapping, metrics: Sequence[str] = ("reward", "mean_spe
         ckpts = first.get("sources", 1) if label not in ("idm", "random") else "-"
         lines.append(f"| {label} | {first['n']} | {ckpts} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def lane_polygon(centre: np.ndarray, width: float) -> np.ndarray:
+    """The outline of a lane of ``width`` (m) around its centre line: ``(P, 2) -> (2P, 2)``, m."""
+    centre = np.asarray(centre, dtype=float)
+    if centre.ndim != 2 or centre.shape[1] != 2 or len(centre) < 2:
+        raise ValueError(f"a lane centre line must be (P >= 2, 2) points; got shape {centre.shape}")
+    tangent = np.gradient(centre, axis=0)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return np.concatenate([centre + width / 2 * normal, (centre - width / 2 * normal)[::-1]])
+
+
+def draw_road(ax: plt.Axes, road: "MergeEnv | Mapping[str, Any]", snapshot: Snapshot | None = None, *,
+              scenario: ScenarioConfig | None = None, front: np.ndarray | None = None,
+              opposite: np.ndarray | None = None, names: Sequence[str] | None = None, title: bool = True) -> plt.Axes:
+    """Draw the lanes, the vehicles of ``snapshot`` and arrows to each agent's front and opposite vehicle.
+
+    Args:
+        ax: the axes to draw on (x and y in m, equal aspect).
+        road: a :class:`~pamerge.env.MergeEnv` (its lanes, and by default its current snapshot,
+            neighbours, agent names and scenario), or ``{lane id: (P, 2) centre line, m}``.
+        snapshot: the traffic to draw; None draws the env's current one (or the road alone).
+        scenario: lane width, vehicle size and merge point; default the env's, else ``ScenarioConfig()``.
+        front, opposite: ``(N,)`` slot of each agent's front / opposite vehicle, -1 for none; arrows
+            are solid green to ``f(i)`` and dashed red to ``o(i)``.
+        names: a label per slot (default ``vehNN``).
+        title: write a title with the time and the legend of colours.
+
+    Vehicles are drawn length × width behind their front bumper (``snapshot.x``, ``.y``), rotated by
+    their heading, blue on the highway and orange on the merge road.
+    """
+    if hasattr(road, "sim") and hasattr(road, "scenario"):   # a MergeEnv
+        env = road
+        lanes = env.sim.lane_shapes()
+        snapshot = env.snapshot if snapshot is None else snapshot
+        scenario = scenario or env.scenario
+        front = env.front if front is None else front
+        opposite = env.opposite if opposite is None else opposite
+        names = names or env.possible_agents
+    elif isinstance(road, Mapping):
+        lanes = road
+    else:
+        raise TypeError(f"draw_road needs a MergeEnv or a {{lane: (P, 2) centre line}} mapping; got {type(road).__name__}")
+    cfg = scenario or ScenarioConfig()
+    for centre in lanes.values():
+        centre = np.asarray(centre, dtype=float)
+        ax.fill(*lane_polygon(centre, cfg.lane_width).T, color="0.82", lw=0, zorder=0)
+        ax.plot(centre[:, 0], centre[:, 1], color="white", lw=0.6, ls=(0, (6, 6)), zorder=1)
+    ax.axvline(cfg.merge_position, color="0.4", lw=0.8, ls=":", zorder=1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if snapshot is None:
+        return ax
+    n = len(snapshot.present)
+    names = list(names) if names is not None else [f"veh{i:02d}" for i in range(n)]
+    heading = np.radians(snapshot.angle)                                        # (N,) rad
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)           # (N, 2)
+    bumper = np.stack([snapshot.x, snapshot.y], axis=1)                        # (N, 2) m, front bumper
+    centre = bumper - cfg.vehicle_length / 2 * direction                       # (N, 2) m
+    for i in np.flatnonzero(snapshot.present):
+        back = bumper[i] - cfg.vehicle_length * direction[i]
+        corner = back + cfg.vehicle_width / 2 * np.array([direction[i, 1], -direction[i, 0]])
+        colour = "tab:orange" if snapshot.road[i] == ROAD_RAMP else "tab:blue"
+        ax.add_patch(Rectangle(corner, cfg.vehicle_length, cfg.vehicle_width, angle=float(snapshot.angle[i]),
+                               color=colour, zorder=3))
+        ax.annotate(names[i], centre[i] + (0, 2.6), ha="center", fontsize=8)
+    links = [(front, "-", "tab:green"), (opposite, "--", "tab:red")]
+    for i in np.flatnonzero(snapshot.present):
+        for slots, style, colour in links:
+            j = -1 if slots is None else int(slots[i])
+            if j >= 0:
+                ax.annotate("", xy=centre[j], xytext=centre[i], zorder=4,
+                            arrowprops=dict(arrowstyle="->", ls=style, color=colour, lw=1.2,
+                                            connectionstyle="arc3,rad=0.12", shrinkA=4, shrinkB=4))
+    if title:
+        ax.set_title(f"t = {snapshot.time:.1f} s    blue: highway, orange: merge road    green: front f(i), "
+                     f"red dashed: opposite o(i)    dotted: merge point", fontsize=9)
+    return ax
 
 
 def _finish(fig: plt.Figure, out: Path | str | None) -> plt.Figure:
