@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast lab bench clean
+.PHONY: install demo test test-fast test-notebooks strip-notebooks lab bench clean
 
 install: $(STAMP)
 
@@ -22,9 +22,23 @@ demo: install
 
 # Two workers on two cores, one torch thread each; --dist loadfile keeps each notebook in one kernel.
 TESTENV := OMP_NUM_THREADS=1
+PYTEST := $(BIN)/python -m pytest -n 2 --dist loadfile
+NBVAL := --nbval --nbval-current-env --nbval-sanitize-with notebooks/nbval_sanitize.cfg
 
+# The notebooks run twice: with this CPU's native kernels, then with torch's portable ones
+# (ATEN_CPU_CAPABILITY=default), so a committed output that depends on the CPU fails here, not on
+# a student's machine.
 test: install
-	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile --nbval --nbval-current-env tests notebooks
+	$(TESTENV) $(PYTEST) $(NBVAL) tests notebooks
+	$(TESTENV) ATEN_CPU_CAPABILITY=default $(PYTEST) $(NBVAL) notebooks
+
+test-notebooks: install
+	$(TESTENV) $(PYTEST) $(NBVAL) notebooks
+	$(TESTENV) ATEN_CPU_CAPABILITY=default $(PYTEST) $(NBVAL) notebooks
+
+# Remove execution timestamps and widget state before committing; tests/test_notebooks_clean.py checks.
+strip-notebooks: install
+	$(BIN)/python tests/notebook_hygiene.py --strip notebooks/*.ipynb
 
 test-fast: install
 	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile tests
