@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast test-notebooks strip-notebooks lab bench clean
+.PHONY: install demo test test-fast test-notebooks strip-notebooks check-install lab bench clean
 
 install: $(STAMP)
 
@@ -42,6 +42,18 @@ strip-notebooks: install
 
 test-fast: install
 	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# A real non-editable `pip install .` into a throwaway venv (dependencies borrowed from .venv through a
+# .pth file, so nothing is downloaded), then `pamerge bench` run from outside the repository: proves
+# that the net files and benchmarks are found without the source tree.
+check-install: install
+	@set -e; tmp=$$(mktemp -d); $(PY) -m venv $$tmp/venv; \
+	$(BIN)/python -c "import site; print(site.getsitepackages()[0])" > \
+	  "$$($$tmp/venv/bin/python -c 'import site; print(site.getsitepackages()[0])')/pamerge-deps.pth"; \
+	$$tmp/venv/bin/python -m pip install --quiet --no-deps . ; \
+	cd $$tmp && venv/bin/python -c "import pamerge, pamerge.cli as c, pamerge.sumo.net as n; \
+	print('installed at', pamerge.__file__); print('net files', n.COMMITTED_NET_DIR); print('benchmarks', c.BENCH_DIR)"; \
+	cd $$tmp && OMP_NUM_THREADS=1 venv/bin/pamerge bench env --steps 200 --repeats 1; rm -rf $$tmp
 
 lab: install
 	$(BIN)/jupyter lab notebooks

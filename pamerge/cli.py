@@ -14,13 +14,14 @@ from pathlib import Path
 from typing import Sequence
 
 from pamerge.config import BACKENDS, PRESETS, get_preset
+from pamerge.shipped import candidates, shipped_dir
 
 __all__ = ["main", "build_parser"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
               "training": "training_throughput.py",
               "record": "record_overhead.py"}
-BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+BENCH_DIR = shipped_dir("benchmarks")  # beside pamerge/ in a checkout, <prefix>/share/pamerge/ when installed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,7 +146,9 @@ def _demo(a: argparse.Namespace) -> None:
 def _bench(a: argparse.Namespace) -> None:
     path = BENCH_DIR / BENCHMARKS[a.which]
     if not path.exists():
-        raise FileNotFoundError(f"benchmark {path} not found (benchmarks/ ships with the source tree)")
+        raise FileNotFoundError(f"benchmark {path} not found; looked in "
+                                f"{', '.join(str(p) for p in candidates('benchmarks'))} (set PAMERGE_DATA to a "
+                                f"folder holding benchmarks/)")
     sys.argv = [str(path), *a.args]
     runpy.run_path(str(path), run_name="__main__")
 

@@ -24,12 +24,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pamerge.config import ScenarioConfig
+from pamerge.shipped import shipped_dir
 
 __all__ = ["NetInfo", "sumo_home", "sumo_binary", "build_net", "net_for", "read_net", "COMMITTED_NET_DIR",
            "GEOMETRY_FIELDS"]
 
-#: Where the committed default network lives (repository layout: ``sumo_nets/`` beside ``pamerge/``).
-COMMITTED_NET_DIR = Path(__file__).resolve().parents[2] / "sumo_nets" / "merge"
+#: Where the committed default network lives: ``sumo_nets/merge`` beside ``pamerge/`` in a checkout, or
+#: ``<prefix>/share/pamerge/sumo_nets/merge`` after ``pip install .`` (see :mod:`pamerge.shipped`).
+COMMITTED_NET_DIR = shipped_dir("sumo_nets/merge")
 
 #: The ScenarioConfig fields the network depends on.
 GEOMETRY_FIELDS = ("highway_length", "highway_lanes", "lane_width", "ramp_length", "merge_position",
