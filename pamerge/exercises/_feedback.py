@@ -9,7 +9,7 @@ import numpy as np
 
 __all__ = ["Feedback", "NOT_DONE", "passed", "failed", "call", "is_stub", "first_match"]
 
-NOT_DONE = "not answered yet"
+NOT_DONE = "the stub is not filled in yet"
 """The start of the message for a stub that is still a stub (``raise NotImplementedError``, ``None``, ``...``)."""
 
 
@@ -17,7 +17,7 @@ NOT_DONE = "not answered yet"
 class Feedback:
     """The verdict of a checker: ``passed``, and a message that says what is right or wrong.
 
-    ``str(feedback)`` is the text a student reads: ``"Correct: ..."`` or ``"Not yet: ...`` followed by
+    ``str(feedback)`` is the text a student reads: ``"Correct: ..."`` or ``"Not yet: ..."`` followed by
     ``"Hint: ..."``. ``bool(feedback)`` is ``passed``, so ``assert check_x(answer)`` works too.
     """
 
@@ -60,11 +60,11 @@ def call(fn: Callable[..., Any], *args: Any, hint: str) -> tuple[Any, Feedback |
     try:
         out = fn(*args)
     except NotImplementedError:
-        return None, failed(f"{NOT_DONE}: the function still raises NotImplementedError", hint)
+        return None, failed(f"{NOT_DONE} (it still raises NotImplementedError)", hint)
     except Exception as err:  # the student's code may fail in any way: report it, do not crash the cell
         return None, failed(f"your function raised {type(err).__name__}: {err}", hint)
     if is_stub(out):
-        return None, failed(f"{NOT_DONE}: the function returned {out!r}", hint)
+        return None, failed(f"{NOT_DONE} (it returned {out!r})", hint)
     return out, None
 
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from pamerge.config import RewardWeights, ScenarioConfig
-from pamerge.exercises._feedback import Feedback, failed, first_match, is_stub, passed
+from pamerge.exercises._feedback import NOT_DONE, Feedback, failed, first_match, is_stub, passed
 from pamerge.reward import reward_terms, total_reward
 from pamerge.sim import ROAD_RAMP, Snapshot
 
@@ -38,7 +38,7 @@ def exercise_state(cfg: ScenarioConfig) -> Snapshot:
 def check_reward_by_hand(velocity: Any, reward: Any) -> Feedback:
     """Check the student's ``velocity`` term and ``reward`` r(t) for :func:`exercise_state`."""
     if is_stub(velocity) or is_stub(reward):
-        return failed("not answered yet: set my_velocity and my_reward to numbers", HINT)
+        return failed(f"{NOT_DONE} (set my_velocity and my_reward to numbers)", HINT)
     try:
         velocity, reward = float(velocity), float(reward)
     except (TypeError, ValueError):
