@@ -141,9 +141,10 @@ def draw_road(ax: plt.Axes, road: "MergeEnv | Mapping[str, Any]", snapshot: Snap
 
     Args:
         ax: the axes to draw on (x and y in m, equal aspect).
-        road: a :class:`~pamerge.env.MergeEnv` (its lanes, and by default its current snapshot,
-            neighbours, agent names and scenario), or ``{lane id: (P, 2) centre line, m}``.
-        snapshot: the traffic to draw; None draws the env's current one (or the road alone).
+        road: a :class:`~pamerge.env.MergeEnv` (its lanes, and by default the snapshot and neighbours
+            of ``env.last_transition``, its agent names and scenario), or ``{lane id: (P, 2) centre
+            line, m}``.
+        snapshot: the traffic to draw; None draws the env's last transition (or the road alone).
         scenario: lane width, vehicle size and merge point; default the env's, else ``ScenarioConfig()``.
         front, opposite: ``(N,)`` slot of each agent's front / opposite vehicle, -1 for none; arrows
             are solid green to ``f(i)`` and dashed red to ``o(i)``.
@@ -153,13 +154,15 @@ def draw_road(ax: plt.Axes, road: "MergeEnv | Mapping[str, Any]", snapshot: Snap
     Vehicles are drawn length × width behind their front bumper (``snapshot.x``, ``.y``), rotated by
     their heading, blue on the highway and orange on the merge road.
     """
-    if hasattr(road, "sim") and hasattr(road, "scenario"):   # a MergeEnv
+    if hasattr(road, "lane_shapes") and hasattr(road, "scenario"):   # a MergeEnv
         env = road
-        lanes = env.sim.lane_shapes()
-        snapshot = env.snapshot if snapshot is None else snapshot
+        lanes = env.lane_shapes()
+        now = env.last_transition                                      # None before the first reset
+        if snapshot is None and now is not None:
+            snapshot = now.snapshot
+            front = now.front if front is None else front
+            opposite = now.opposite if opposite is None else opposite
         scenario = scenario or env.scenario
-        front = env.front if front is None else front
-        opposite = env.opposite if opposite is None else opposite
         names = names or env.possible_agents
     elif isinstance(road, Mapping):
         lanes = road
