@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-fast lab bench clean
+.PHONY: install demo test test-fast test-notebooks strip-notebooks check-install lab bench clean
 
 install: $(STAMP)
 
@@ -22,12 +22,38 @@ demo: install
 
 # Two workers on two cores, one torch thread each; --dist loadfile keeps each notebook in one kernel.
 TESTENV := OMP_NUM_THREADS=1
+PYTEST := $(BIN)/python -m pytest -n 2 --dist loadfile
+NBVAL := --nbval --nbval-current-env --nbval-sanitize-with notebooks/nbval_sanitize.cfg
 
+# The notebooks run twice: with this CPU's native kernels, then with torch's portable ones
+# (ATEN_CPU_CAPABILITY=default), so a committed output that depends on the CPU fails here, not on
+# a student's machine.
 test: install
-	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile --nbval --nbval-current-env tests notebooks
+	$(TESTENV) $(PYTEST) $(NBVAL) tests notebooks
+	$(TESTENV) ATEN_CPU_CAPABILITY=default $(PYTEST) $(NBVAL) notebooks
+
+test-notebooks: install
+	$(TESTENV) $(PYTEST) $(NBVAL) notebooks
+	$(TESTENV) ATEN_CPU_CAPABILITY=default $(PYTEST) $(NBVAL) notebooks
+
+# Remove execution timestamps and widget state before committing; tests/test_notebooks_clean.py checks.
+strip-notebooks: install
+	$(BIN)/python tests/notebook_hygiene.py --strip notebooks/*.ipynb
 
 test-fast: install
 	$(TESTENV) $(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# A real non-editable `pip install .` into a throwaway venv (dependencies borrowed from .venv through a
+# .pth file, so nothing is downloaded), then `pamerge bench` run from outside the repository: proves
+# that the net files and benchmarks are found without the source tree.
+check-install: install
+	@set -e; tmp=$$(mktemp -d); $(PY) -m venv $$tmp/venv; \
+	$(BIN)/python -c "import site; print(site.getsitepackages()[0])" > \
+	  "$$($$tmp/venv/bin/python -c 'import site; print(site.getsitepackages()[0])')/pamerge-deps.pth"; \
+	$$tmp/venv/bin/python -m pip install --quiet --no-deps . ; \
+	cd $$tmp && venv/bin/python -c "import pamerge, pamerge.cli as c, pamerge.sumo.net as n; \
+	print('installed at', pamerge.__file__); print('net files', n.COMMITTED_NET_DIR); print('benchmarks', c.BENCH_DIR)"; \
+	cd $$tmp && OMP_NUM_THREADS=1 venv/bin/pamerge bench env --steps 200 --repeats 1; rm -rf $$tmp
 
 lab: install
 	$(BIN)/jupyter lab notebooks
