@@ -1,0 +1,232 @@
+"""What the temporal attention attends to: focus metrics over attention weights.
+
+Every function takes attention weights shaped ``(..., H, T, T)`` [head, query, key], as
+:attr:`pamerge.nn.AgentQNetwork.last_attention` gives them per encoder (``"front"``, ``"opposite"``):
+each query row is a distribution over the ``T = w + 1`` past steps of a neighbour's history, keys
+oldest first (key ``T - 1`` is the newest step, "now").
+
+The metrics (all pure numpy, no torch needed):
+
+* :func:`relative_entropy` -- per head, the entropy of a query row divided by that of the uniform
+  row, ``log T``, averaged over queries: 1 = uniform (attends to nothing in particular), 0 = one-hot.
+* :func:`received_weight` -- per head, the weight each past step receives, averaged over queries;
+  :func:`newest_weight` and :func:`oldest_weight` pick its last and first entries (uniform: ``1/T``).
+* :func:`weight_spread` -- how much the received weights vary between decisions (agents, steps):
+  the mean total-variation distance of each decision's received weights from their mean; 0 when
+  every decision attends alike, at most 1.
+* :func:`attention_metrics` bundles them into :class:`AttentionMetrics` for a set of decisions;
+  :func:`grouped_metrics` does so per group of a label array over an
+  :class:`~pamerge.record.EpisodeTrace` (:func:`situation_labels`: approaching the merge beside a
+  vehicle on the other road, following, free driving).
+
+For training logs, :class:`EpisodeAttention` (and the one-call :func:`episode_attention_entropy`)
+summarises one episode into ``attention_entropy_front`` and ``attention_entropy_opposite``: the mean
+relative entropy over the decisions of agents that had that neighbour (NaN when none did). Decisions
+without the neighbour are left out because the encoder then sees an all-zero history, whose keys are
+equal, so its attention is uniform by construction and says nothing about what was learned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
+
+import numpy as np
+
+from pamerge.observation import NONE
+
+if TYPE_CHECKING:
+    from pamerge.record.trace import EpisodeTrace
+    from pamerge.transition import Transition
+
+__all__ = ["ENCODERS", "SITUATIONS", "AttentionMetrics", "EpisodeAttention", "relative_entropy", "received_weight",
+           "newest_weight", "oldest_weight", "weight_spread", "attention_metrics", "neighbour_masks",
+           "episode_attention_entropy", "situation_labels", "grouped_metrics"]
+
+ENCODERS = ("front", "opposite")
+"""The two attention encoders of the utility network, by the neighbour they read."""
+
+SITUATIONS = ("merge", "follow", "free")
+"""Labels of :func:`situation_labels`: with an opposite vehicle (approaching the merge beside a vehicle on
+the other road), with only a front vehicle, with neither."""
+
+
+def _as_weights(weights: Any) -> np.ndarray:
+    """``weights`` as a float64 array ``(..., H, T, T)``; ``ValueError`` naming the shape otherwise."""
+    if hasattr(weights, "detach"):  # a torch tensor (kept import-free: torch is not needed here)
+        weights = weights.detach().cpu().numpy()
+    a = np.asarray(weights, dtype=np.float64)
+    if a.ndim < 3 or a.shape[-1] != a.shape[-2]:
+        raise ValueError(f"attention weights of shape {a.shape} are invalid: expected (..., H, T, T) "
+                         f"[head, query, key] with as many queries as keys")
+    if a.shape[-1] < 2:
+        raise ValueError(f"attention weights of shape {a.shape} are invalid: relative entropy needs T >= 2 steps")
+    if a.size and (not np.isfinite(a).all() or a.min() < 0):
+        raise ValueError("attention weights are invalid: they must be finite and >= 0 (softmax rows)")
+    return a
+
+
+def relative_entropy(weights: Any) -> np.ndarray:
+    """Entropy of each query row over ``log T`` (its uniform value), averaged over queries:
+    ``(..., H, T, T) -> (..., H)``; 1 = uniform, 0 = all weight on one step."""
+    a = _as_weights(weights)
+    t = a.shape[-1]
+    plogp = np.where(a > 0, a * np.log(np.where(a > 0, a, 1.0)), 0.0)  # 0 log 0 = 0
+    return (-plogp.sum(-1) / np.log(t)).mean(-1)  # (..., H, T) rows -> (..., H)
+
+
+def received_weight(weights: Any) -> np.ndarray:
+    """The weight each past step (key) receives, averaged over queries: ``(..., H, T, T) -> (..., H, T)``,
+    oldest step first; each row sums to 1."""
+    return _as_weights(weights).mean(-2)
+
+
+def newest_weight(weights: Any) -> np.ndarray:
+    """Weight the newest step (the last key) receives, per head: ``(..., H, T, T) -> (..., H)``; uniform 1/T."""
+    return received_weight(weights)[..., -1]
+
+
+def oldest_weight(weights: Any) -> np.ndarray:
+    """Weight the oldest step (the first key) receives, per head: ``(..., H, T, T) -> (..., H)``; uniform 1/T."""
+    return received_weight(weights)[..., 0]
+
+
+def weight_spread(weights: Any) -> np.ndarray:
+    """How much the received weights differ between decisions: ``(M, H, T, T) -> (H,)``.
+
+    The mean over the ``M`` decisions of the total-variation distance (half the L1 distance) between a
+    decision's received weights and their mean over all ``M``: 0 when every decision attends alike,
+    up to 1 for decisions that put all weight on different steps. NaN for ``M = 0``.
+    """
+    got = received_weight(weights)  # (M, H, T)
+    if got.ndim != 3:
+        raise ValueError(f"weight_spread needs (M, H, T, T) weights of M decisions, got {got.shape[:-1] + got.shape[-1:]}"
+                         f" received weights")
+    if not len(got):
+        return np.full(got.shape[1], np.nan)
+    return 0.5 * np.abs(got - got.mean(0)).sum(-1).mean(0)
+
+
+@dataclass(frozen=True)
+class AttentionMetrics:
+    """Focus metrics of one encoder over ``decisions`` decisions; arrays are per head ``(H,)`` (NaN when
+    there were no decisions)."""
+
+    decisions: int
+    """How many decisions (agent, step) the figures average over."""
+    entropy: np.ndarray
+    """``(H,)`` mean relative entropy (1 = uniform, 0 = one-hot)."""
+    newest: np.ndarray
+    """``(H,)`` mean weight of the newest step (uniform: ``1/T``)."""
+    oldest: np.ndarray
+    """``(H,)`` mean weight of the oldest step (uniform: ``1/T``)."""
+    spread: np.ndarray
+    """``(H,)`` :func:`weight_spread` of the decisions (0 = all attend alike)."""
+    steps: int
+    """``T``, the steps of history attended over (uniform weight ``1/T``)."""
+
+    def describe(self) -> str:
+        """One line with the figures averaged over heads, rounded (e.g. for a notebook)."""
+        if not self.decisions:
+            return "no decisions"
+        return (f"{self.decisions} decisions: entropy {np.mean(self.entropy):.4f} of uniform, newest step "
+                f"{np.mean(self.newest):.3f}, oldest {np.mean(self.oldest):.3f} (uniform {1 / self.steps:.3f}), "
+                f"spread {np.mean(self.spread):.4f}")
+
+
+def attention_metrics(weights: Any) -> AttentionMetrics:
+    """:class:`AttentionMetrics` of ``M`` decisions' weights ``(M, H, T, T)`` (any leading axes are
+    flattened into decisions)."""
+    a = _as_weights(weights)
+    a = a.reshape(-1, *a.shape[-3:])  # (M, H, T, T)
+    h, t = a.shape[1], a.shape[-1]
+    if not len(a):
+        nan = np.full(h, np.nan)
+        return AttentionMetrics(0, nan, nan, nan, nan.copy(), t)
+    return AttentionMetrics(len(a), relative_entropy(a).mean(0), newest_weight(a).mean(0), oldest_weight(a).mean(0),
+                            weight_spread(a), t)
+
+
+def neighbour_masks(state: "Transition") -> dict[str, np.ndarray]:
+    """``{"front": (N,), "opposite": (N,)}`` bool: the agents deciding in ``state`` that have a front
+    (an opposite) vehicle -- the masks :class:`EpisodeAttention` takes."""
+    acting = state.acting
+    return {"front": acting & (state.front != NONE), "opposite": acting & (state.opposite != NONE)}
+
+
+class EpisodeAttention:
+    """Accumulates one episode's attention into ``attention_entropy_front`` / ``_opposite``.
+
+    Call :meth:`add` after each decision with the network's ``last_attention`` (``{"front": (N, H, T, T),
+    "opposite": ...}``, torch or numpy) and the ``(N,)`` masks of the agents that had a front / an
+    opposite neighbour (:func:`neighbour_masks` of the state the decision was taken in); :meth:`result`
+    gives the mean relative entropy (over heads and the masked decisions) per encoder, NaN for an
+    encoder no decision used. Memory stays O(1) over the episode.
+    """
+
+    def __init__(self) -> None:
+        self._sum = {enc: 0.0 for enc in ENCODERS}
+        self._count = {enc: 0 for enc in ENCODERS}
+
+    def add(self, attention: Mapping[str, Any] | None, masks: Mapping[str, Any]) -> None:
+        """Add one decision step: ``attention`` as ``last_attention`` gives it (None, e.g. VQMIX: ignored)."""
+        if attention is None:
+            return
+        for enc in ENCODERS:
+            a = _as_weights(attention[enc])  # (N, H, T, T)
+            mask = np.asarray(masks[enc], dtype=bool)
+            if mask.shape != a.shape[:-3]:
+                raise ValueError(f"the {enc} mask has shape {mask.shape}; the attention weights {a.shape} need "
+                                 f"{a.shape[:-3]} (one entry per agent slot)")
+            if mask.any():
+                self._sum[enc] += float(relative_entropy(a[mask]).mean(-1).sum())  # (M, H) -> sum of M means
+                self._count[enc] += int(mask.sum())
+
+    def result(self) -> dict[str, float]:
+        """``{"attention_entropy_front": e_f, "attention_entropy_opposite": e_o}`` (NaN where no decision had
+        that neighbour)."""
+        return {f"attention_entropy_{enc}": self._sum[enc] / self._count[enc] if self._count[enc] else float("nan")
+                for enc in ENCODERS}
+
+
+def episode_attention_entropy(attention: Iterable[Mapping[str, Any] | None],
+                              front: Iterable[Any], opposite: Iterable[Any]) -> dict[str, float]:
+    """One episode's ``{"attention_entropy_front", "attention_entropy_opposite"}`` (see :class:`EpisodeAttention`).
+
+    Args:
+        attention: per decision step, the network's ``last_attention`` dict (``(N, H, T, T)`` per encoder).
+        front: per step, the ``(N,)`` bool mask of the deciding agents that had a front vehicle.
+        opposite: per step, the same for an opposite vehicle.
+    """
+    acc = EpisodeAttention()
+    for att, f, o in zip(attention, front, opposite, strict=True):
+        acc.add(att, {"front": f, "opposite": o})
+    return acc.result()
+
+
+def situation_labels(trace: "EpisodeTrace") -> np.ndarray:
+    """``(K, N)`` str label of each decision of ``trace`` (:data:`SITUATIONS`; ``""`` where the slot did not
+    decide): ``"merge"`` with an opposite vehicle, ``"follow"`` with only a front vehicle, ``"free"`` else."""
+    k = trace.steps
+    alive, front, opp = trace.alive[:k], trace.front[:k], trace.opposite[:k]  # decision k is taken in state k
+    labels = np.where(opp != NONE, "merge", np.where(front != NONE, "follow", "free"))
+    return np.where(alive, labels, "")
+
+
+def grouped_metrics(trace: "EpisodeTrace", labels: np.ndarray | None = None) -> dict[str, dict[str, AttentionMetrics]]:
+    """``{label: {encoder: AttentionMetrics}}`` over the decisions of ``trace`` grouped by ``labels``
+    (``(K, N)``, ``""`` = leave out; default :func:`situation_labels`). Per encoder only the decisions whose
+    agent had that neighbour count. E.g. ``np.broadcast_to(trace.names, trace.action.shape)`` groups by agent.
+    """
+    if trace.attention is None:
+        raise ValueError(f"the {trace.policy} trace has no attention weights (only PA-QMIX policies have them)")
+    labels = situation_labels(trace) if labels is None else np.asarray(labels)
+    k = trace.steps
+    if labels.shape != (k, len(trace.names)):
+        raise ValueError(f"labels of shape {labels.shape} are invalid: expected (K, N) = {(k, len(trace.names))}")
+    has = {"front": trace.front[:k] != NONE, "opposite": trace.opposite[:k] != NONE}  # (K, N)
+    out: dict[str, dict[str, AttentionMetrics]] = {}
+    for label in sorted(set(labels[trace.alive[:k]].tolist()) - {""}):
+        group = (labels == label) & trace.alive[:k]
+        out[label] = {enc: attention_metrics(trace.attention[enc][group & has[enc]]) for enc in ENCODERS}
+    return out
