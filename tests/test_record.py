@@ -88,16 +88,18 @@ def test_recording_holds_road_vehicles_attention_q_and_rewards_over_every_step(l
     ents = read_entities(out)
     k = plain["steps"]
     assert summary.steps == k and summary.path == out and summary.bytes == out.stat().st_size
-    assert ents["/road"].static and "LineStrips2D:strips" in ents["/road"].components
-    assert {e.split("/")[2] for e in ents if e.startswith("/vehicles/")} == plain["vehicles"]
+    assert ents["/map/road"].static and "LineStrips2D:strips" in ents["/map/road"].components
+    assert {e.split("/")[3] for e in ents if e.startswith("/map/vehicles/")} == plain["vehicles"]
     for v in plain["vehicles"]:
-        assert "Boxes2D:half_sizes" in ents[f"/vehicles/{v}"].components
+        assert "Boxes2D:half_sizes" in ents[f"/map/vehicles/{v}"].components
     assert plain["agents"]
     for a in plain["agents"]:
         for part, comp in (("attention/front", "Tensor:data"), ("attention/opposite", "Tensor:data"),
-                           ("received/front", "BarChart:values"), ("q", "BarChart:values"),
-                           ("action", "Scalars:scalars")):
+                           ("attention/front", "Tensor:value_range"), ("q", "BarChart:values"),
+                           ("chosen", "BarChart:abscissa"), ("action", "Scalars:scalars"),
+                           ("command", "Scalars:scalars"), ("speed", "Scalars:scalars")):
             assert comp in ents[f"/agents/{a}/{part}"].components, (a, part)
+    assert ents["/map/legend/cars"].static and "Boxes2D:labels" in ents["/map/legend/cars"].components
     for term in TERMS:
         assert np.array_equal(ents[f"/reward/terms/{term}"].steps, np.arange(1, k + 1))
     # the step timeline spans exactly the env steps: states 0..K, rewards of steps 1..K
@@ -125,11 +127,24 @@ def test_attention_read_back_is_one_distribution_per_query_and_head(learned):
     t = TINY.scenario.window + 1
     assert att.shape == (len(steps), TINY.model.n_heads, t, t)
     assert np.allclose(att.sum(-1), 1.0, atol=2e-3)  # stored as float16
+    # received: weight minus uniform, only in the decisions that had a front vehicle to attend to
     s2, got = read_tensors(out, f"/agents/{a}/received/front", "BarChart:values")
-    assert np.array_equal(s2, steps) and np.allclose(got, att.mean(axis=(1, 2)), atol=2e-3)
+    assert set(s2) <= set(steps) and len(s2) > 0
+    at = np.searchsorted(steps, s2)
+    assert np.allclose(got, att[at].mean(axis=(1, 2)) - 1 / t, atol=2e-3) and np.allclose(got.sum(1), 0, atol=1e-4)
     _, q = read_tensors(out, f"/agents/{a}/q", "BarChart:values")
     _, action = read_scalars(out, f"/agents/{a}/action")
     assert q.shape == (len(steps), TINY.scenario.n_actions) and np.array_equal(q.argmax(1), action)
+    # the chosen action's bar: its Q-value, centred (left edge half a bar left of) on its acceleration
+    _, chosen = read_tensors(out, f"/agents/{a}/chosen", "BarChart:values")
+    _, left = read_tensors(out, f"/agents/{a}/chosen", "BarChart:abscissa")
+    accel = np.asarray(TINY.scenario.accelerations)[action.astype(int)]
+    assert np.allclose(chosen[:, 0], q.max(1)) and np.allclose(left[:, 0] + 0.4, accel)
+    _, command = read_scalars(out, f"/agents/{a}/command")
+    assert np.allclose(command, accel)
+    # the colour range: centred on uniform, the same for every agent
+    lo, hi = _static(out, f"/agents/{a}/attention/front", "Tensor:value_range")
+    assert np.isclose((lo + hi) / 2, 1 / t) and hi > 1 / t
 
 
 def test_idm_recording_from_the_cli_has_vehicles_and_rewards_but_no_attention(tmp_path, checkpoint):
@@ -140,10 +155,10 @@ def test_idm_recording_from_the_cli_has_vehicles_and_rewards_but_no_attention(tm
     ents = read_entities(out)
     steps, _ = read_scalars(out, "/reward/total")
     assert len(steps) == plain["steps"]
-    assert {e.split("/")[2] for e in ents if e.startswith("/vehicles/")} == plain["vehicles"]
-    assert not any("attention" in e or e.endswith("/q") for e in ents)
+    assert {e.split("/")[3] for e in ents if e.startswith("/map/vehicles/")} == plain["vehicles"]
+    assert not any("attention" in e or e.endswith("/q") or e.endswith("/command") for e in ents)
     assert "/reward/total" in ents and all(f"/reward/terms/{t}" in ents for t in TERMS)
-    assert any(e.endswith("/neighbours") for e in ents)
+    assert any(e.startswith("/map/neighbours/") for e in ents) and "/map" in ents  # the zoom follows an agent
 
 
 def test_comparison_puts_idm_and_the_policy_under_two_roots_of_one_file(tmp_path, checkpoint):
@@ -173,28 +188,66 @@ def test_show_streams_into_the_notebook_widget_without_a_browser(learned):
     assert type(viewer).__name__ == "Viewer"
 
 
-def _view_origins(path: Path) -> list[str]:
-    """The origins of the views of the layout stored in a recording file."""
+def _blueprint_column(path: Path, component: str) -> list:
+    """Every value of ``component`` in the layout stored in a recording file."""
     reader = RrdReader(path)
-    origins = []
+    values = []
     for chunk in reader.store(store=reader.blueprints()[0]).stream():
         batch = chunk.to_record_batch()
-        if "ViewBlueprint:space_origin" in batch.schema.names:
-            origins += [o for row in batch.column("ViewBlueprint:space_origin").to_pylist() for o in row or []]
-    return origins
+        if component in batch.schema.names:
+            values += [v for row in batch.column(component).to_pylist() for v in row or []]
+    return values
+
+
+def _view_origins(path: Path) -> list[str]:
+    """The origins of the views of the layout stored in a recording file."""
+    return _blueprint_column(path, "ViewBlueprint:space_origin")
+
+
+def _static(path: Path, entity: str, component: str) -> list:
+    """The static value of ``component`` at ``entity``."""
+    for chunk in RrdReader(path).store().stream():
+        if chunk.entity_path == entity and chunk.is_static and component in chunk.to_record_batch().schema.names:
+            return chunk.to_record_batch().column(component).to_pylist()[0][0]
+    raise AssertionError(f"no static {component} at {entity}")
 
 
 def test_layout_opens_on_the_road_and_the_chosen_agents_views(tmp_path, checkpoint, learned):
     out, _, summary = learned
     origins = _view_origins(out)
-    assert "/" in origins  # the road view
+    assert "/map" in origins and "/" in origins  # the whole road and the zoom (map moved to follow the agent)
     assert f"/agents/{summary.focus_agent}/attention/front" in origins
-    assert f"/agents/{summary.focus_agent}/q" in origins
+    assert f"/agents/{summary.focus_agent}" in origins  # received weights, Q-values and the chosen action
     assert summary.focus_agent in {"veh%02d" % i for i in range(TINY.scenario.n_vehicles)}
     compare = tmp_path / "compare.rrd"
     record_comparison(checkpoint, SEED, compare, focus_agent="veh02")
     origins = _view_origins(compare)
-    assert {"/idm", "/pa-qmix", "/pa-qmix/agents/veh02/attention/opposite"} <= set(origins)
+    assert {"/idm", "/idm/map", "/pa-qmix", "/pa-qmix/map", "/pa-qmix/agents/veh02/attention/opposite"} <= set(origins)
+
+
+def test_the_focus_agent_is_the_one_on_the_road_longest_and_the_timeline_opens_on_it(learned):
+    out, _, summary = learned
+    ents = read_entities(out)
+    decisions = {a: len(read_scalars(out, f"/agents/{a}/speed")[0]) for a in
+                 {e.split("/")[2] for e in ents if e.startswith("/agents/")}}
+    assert decisions[summary.focus_agent] == max(decisions.values())
+    # the zoom follows it: map is moved by minus its centre at every state it is on the road
+    steps, _ = read_scalars(out, f"/agents/{summary.focus_agent}/speed")
+    assert set(steps) <= set(ents["/map"].steps)
+    # the time panel selects its decisions and plays them (the viewer starts at the selection's start)
+    selection = _blueprint_column(out, "TimePanelBlueprint:time_selection")
+    assert len(selection) == 1, "the layout selects a time range"
+    span_s = (selection[0]["max"] - selection[0]["min"]) / 1e9
+    assert selection[0]["min"] > 0 and np.isclose(span_s, (steps[-1] - steps[0]) * TINY.scenario.step_length)
+    assert _blueprint_column(out, "TimePanelBlueprint:play_state") == [2]  # 2 = playing
+
+
+def test_collapsed_panels_and_split_reward_plots(learned):
+    out, _, _ = learned
+    states = _blueprint_column(out, "PanelBlueprint:state") + _blueprint_column(out, "TimePanelBlueprint:state")
+    assert len(states) == 3 and all(s == 2 for s in states), states  # blueprint, selection, time: 2 = collapsed
+    names = _blueprint_column(out, "ViewBlueprint:display_name")
+    assert any(n.startswith("large terms:") for n in names) and "small terms" in names, names
 
 
 # -- bad input: a clear error before the episode, and no file left behind ------------------------------

@@ -19,31 +19,43 @@ transition that led to it (steps ``1..K``).
 
 Entity tree (``{root}`` is empty for one episode, e.g. ``idm`` / ``pa-qmix`` in a comparison)::
 
-    road, road/centre               LineStrips2D, static: every lane, lane_width wide, and its centre line
-    vehicles/vehNN                  Boxes2D, length x width, label "vehNN 8.3 m/s"; blue: entered on the
-                                    highway, orange: on the ramp, red: collided
-    agents/vehNN/neighbours         Arrows2D to the front vehicle f(i) (green) and opposite o(i) (purple)
+    map                             Transform3D: minus the focus agent's centre while it is on the road, so
+                                    a view with origin ``{root}`` follows it (the zoom); origin
+                                    ``{root}/map`` shows the whole road, still
+    map/road, map/road/centre       LineStrips2D, static: every lane, lane_width wide, and its centre line
+    map/vehicles/vehNN              Boxes2D, length x width, label "NN v" (number, speed m/s); blue: entered on
+                                    the highway, orange: on the ramp, red: collided
+    map/neighbours/vehNN            Arrows2D to the front vehicle f(i) (green) and opposite o(i) (purple)
+    map/legend/...                  static boxes, arrows and a text saying what the colours and labels mean
+    zoom/labels                     Points2D labels of the vehicles near the focus agent, in its frame
+                                    (rerun 0.41 draws labels of moved entities at unmoved positions)
     agents/vehNN/attention/front    Tensor (H, T, T) [head, query, key]: attention weights of the front
-    agents/vehNN/attention/opposite   and the opposite encoder (T = w + 1, oldest step first)
-    agents/vehNN/received/front     BarChart (T,): the weight each past step receives, the mean over
-    agents/vehNN/received/opposite    heads and queries; x = lag in steps (-w .. 0, 0 = now)
-    agents/vehNN/q                  BarChart (A,): Q_i(o_i, a); x = the action's acceleration, m/s^2
-    agents/vehNN/action, .../speed  Scalars: the chosen action index, the speed (m/s)
+    agents/vehNN/attention/opposite   and the opposite encoder (T = w + 1, oldest step first); a static
+                                    value_range 1/T -+ d fitted to the episode (see ``layout.attention_range``)
+    agents/vehNN/received/front     BarChart (T,): the weight each past step receives minus 1/T (0 = uniform),
+    agents/vehNN/received/opposite    mean over heads and queries; x = lag in steps (-w .. 0, 0 = now); only
+                                    in decisions that had that neighbour
+    agents/vehNN/q                  BarChart (A,): Q_i(o_i, a); bars centred on the action's acceleration, m/s^2
+    agents/vehNN/chosen             BarChart (1,): the chosen action's bar, drawn over ``q`` in yellow
+    agents/vehNN/action             Scalars: the chosen action index
+    agents/vehNN/command, .../speed Scalars: the chosen acceleration (m/s^2), the speed (m/s)
     reward/total, reward/return     Scalars: r(t) and its running sum
     reward/terms/<term>             Scalars: the 8 named terms of ``pamerge.reward.TERMS``
-    events                          TextLog: departures, arrivals, collisions
+    events                          TextLog: "time s  [root: ]what" for departures, arrivals, collisions
 
 Only what a policy has is logged: IDM and random have no attention or Q-values, VQMIX no attention.
 
-Choosing the agent: the blueprint (the initial layout) shows the agent ``focus_agent`` (default: the
-ramp agent that most often had a front or opposite vehicle to attend to). Every agent's data is in
-the file: in the viewer select an attention, Q or action view and change its *origin* to
-``agents/vehNN/...``, or drag an entity from the streams panel into the view.
+Choosing the agent: the layout (see :mod:`~pamerge.record.layout`) shows the agent ``focus_agent``
+(default: the one on the road longest, see :meth:`EpisodeTrace.default_focus`), and the time panel opens
+on its decisions. Every agent's data is in the file: in the viewer select an attention, Q or speed view
+and change its *origin* to ``agents/vehNN/...``; the zoom follows the focus agent only (the ``map``
+transform is written for it).
 
 Drawing: rerun's 2D views point y down, so vehicles and road are logged at ``(x, -y)`` (the ramp
 appears below the highway, as on a map). rerun 0.41 has no rotated 2D boxes: a box is centred exactly
 (front bumper minus half a length along the heading) but drawn axis-aligned, so ramp vehicles are
-drawn ``ramp_angle`` (15 deg) off their heading.
+drawn ``ramp_angle`` (15 deg) off their heading. Outlines and arrows have radii in UI points, so they
+are as thick on the whole road as zoomed in.
 
 All data of an episode is collected in memory (:class:`EpisodeTrace`) and sent column-wise once at
 the end (``send_columns``): per-step ``rr.log`` calls would cost more than the episode itself.

@@ -111,14 +111,25 @@ class EpisodeTrace:
         return [self.names[i] for i in np.flatnonzero(self.present.any(0))]
 
     def default_focus(self) -> str | None:
-        """The agent the layout shows by default: the one that decided most often with a front or an
-        opposite vehicle to attend to, ramp agents first (they merge); None if nobody decided."""
+        """The agent the layout shows by default: the one on the road longest (most decisions), so its
+        panels are filled for most of the episode; ties go to ramp agents (they merge), then to the one
+        that more often had a front or opposite vehicle to attend to. None if nobody decided."""
         if not self.alive.any():
             return None
+        decisions = self.alive.sum(0).astype(float)  # (N,)
         seen = (self.alive & ((self.front != NONE) | (self.opposite != NONE))).sum(0)  # (N,)
-        score = seen + self.alive.sum(0) / (len(self.time) + 1)  # ties: more decisions
-        score = score + (len(self.time) + 1) * (self.ramp & (seen > 0))
+        big = len(self.time) + 1.0  # > any count: a lexicographic score (decisions, ramp, seen)
+        score = decisions * big * 2 + self.ramp * big + seen
         return self.names[int(np.argmax(np.where(self.alive.any(0), score, -1)))]
+
+    def decision_span(self, agent: str) -> tuple[int, int]:
+        """``(first, last)`` state rows in which ``agent`` decided (``ValueError`` if it never did)."""
+        if agent not in self.names:
+            raise ValueError(f"agent = {agent!r} is invalid: agents are {self.names[0]}..{self.names[-1]}")
+        rows = np.flatnonzero(self.alive[:, self.names.index(agent)])
+        if not rows.size:
+            raise ValueError(f"agent {agent} never decided in this {self.policy} episode (seed {self.seed})")
+        return int(rows[0]), int(rows[-1])
 
 
 def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
