@@ -4,6 +4,7 @@ What a person sees on opening a file (all rows fit a 1440x900 window, side panel
 
     | whole road (all vehicles, legend)            | zoom: 70 m following the focus agent       |
     | focus: front attention | opposite attention | weight - 1/T per lag | Q (chosen) | speed  |
+      (heatmaps: one head on the slider, opening on the least uniform one; colours 1/T -+ d, in the title)
     | r(t) | return | large reward terms | small reward terms | events                            |
 
 In a comparison (``idm`` and a learned policy) the roads and zooms are stacked, one per root, the
@@ -21,11 +22,12 @@ import rerun.blueprint as rrb
 import rerun.blueprint.encodings as rrbe
 from rerun.encodings import AbsoluteTimeRange
 
+from pamerge.analysis import relative_entropy
 from pamerge.observation import NONE
 from pamerge.record.trace import ENCODERS, EpisodeTrace
 from pamerge.reward import TERMS
 
-__all__ = ["ZOOM_HALF_WIDTH", "attention_range", "entity_path", "focus_of", "legend_origin", "large_terms", "make_blueprint",
+__all__ = ["ZOOM_HALF_WIDTH", "attention_range", "entity_path", "focus_of", "focused_head", "legend_origin", "large_terms", "make_blueprint",
            "show"]
 
 ZOOM_HALF_WIDTH = 35.0
@@ -57,6 +59,18 @@ def attention_range(trace: EpisodeTrace, encoder: str) -> tuple[float, float]:
     d = float(np.percentile(dev, 90)) if dev.size else 0.0
     d = float(f"{max(d, 1e-3):.2g}")  # two significant digits: the range is printed in the view's title
     return 1.0 / t - d, 1.0 / t + d
+
+
+def focused_head(trace: EpisodeTrace, encoder: str, agent: str) -> int:
+    """The head of ``encoder`` whose attention is least uniform (lowest mean relative entropy) over
+    ``agent``'s decisions with that neighbour: the one the heatmap opens on (0 if it never had one)."""
+    assert trace.attention is not None
+    i, k = trace.names.index(agent), trace.steps
+    who = trace.front if encoder == "front" else trace.opposite
+    used = trace.alive[:k, i] & (who[:k, i] != NONE)  # (K,)
+    if not used.any():
+        return 0
+    return int(np.argmin(relative_entropy(trace.attention[encoder][:k][used, i]).mean(0)))
 
 
 def legend_origin(trace: EpisodeTrace) -> tuple[float, float]:
@@ -108,20 +122,19 @@ def _focus_panels(root: str, trace: EpisodeTrace, focus: str, traces: Mapping[st
     panels: list[Any] = []
     if trace.attention is not None:
         # rows: queries, columns: keys (past steps, oldest left), one head at a time on the slider
-        heads = rrb.TensorSliceSelection(width=2, height=1, slider=[0],
-                                         indices=[rr.TensorDimensionIndexSelection(dimension=0, index=0)])
-        t = trace.attention["front"].shape[-1]
         for enc in ENCODERS:
             lo, hi = attention_range(trace, enc)
+            heads = rrb.TensorSliceSelection(width=2, height=1, slider=[0], indices=[
+                rr.TensorDimensionIndexSelection(dimension=0, index=focused_head(trace, enc, focus))])
             panels.append(rrb.TensorView(
                 name=f"{enc}: {lo:.3f} cyan…{hi:.3f} yellow",
                 origin=f"{base}/attention/{enc}", slice_selection=heads,
                 scalar_mapping=rrb.TensorScalarMapping(colormap="CyanToYellow")))
-        panels.append(rrb.BarChartView(name="green front, purple opp.: weight−1/T by lag", origin=base,
+        panels.append(rrb.BarChartView(name="green front, purple opp.: weight−1/T by lag (none: no neighbour)", origin=base,
                                        contents=[f"{base}/received/{enc}" for enc in ENCODERS],
                                        plot_legend=rrb.PlotLegend(visible=False)))
     if trace.q is not None:
-        panels.append(rrb.BarChartView(name=f"Q, yellow = chosen ({focus})", origin=base,
+        panels.append(rrb.BarChartView(name=f"Q by command m/s², yellow = chosen ({focus})", origin=base,
                                        contents=[f"{base}/q", f"{base}/chosen"],
                                        plot_legend=rrb.PlotLegend(visible=False)))
     speed = [entity_path(r, "agents", focus, "speed") for r in traces]
