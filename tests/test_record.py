@@ -26,6 +26,7 @@ from pamerge.policies import IDMPolicy, load_policy
 from pamerge import record
 from pamerge.record import (check_seed, read_entities, read_scalars, read_tensors,
                             record_comparison, record_episode, show)
+from pamerge.analysis import relative_entropy
 from pamerge.reward import TERMS
 
 TINY = PRESETS["tiny"]
@@ -240,6 +241,29 @@ def test_the_focus_agent_is_the_one_on_the_road_longest_and_the_timeline_opens_o
     span_s = (selection[0]["max"] - selection[0]["min"]) / 1e9
     assert selection[0]["min"] > 0 and np.isclose(span_s, (steps[-1] - steps[0]) * TINY.scenario.step_length)
     assert _blueprint_column(out, "TimePanelBlueprint:play_state") == [2]  # 2 = playing
+
+
+def test_heatmaps_open_on_the_least_uniform_head_of_the_decisions_with_that_neighbour(learned):
+    out, _, summary = learned
+    reader = RrdReader(out)
+    origin, head = {}, {}
+    for chunk in reader.store(store=reader.blueprints()[0]).stream():
+        batch, path = chunk.to_record_batch(), chunk.entity_path
+        if "ViewBlueprint:space_origin" in batch.schema.names:
+            origin[path] = batch.column("ViewBlueprint:space_origin").to_pylist()[0][0]
+        if "TensorSliceSelection:indices" in batch.schema.names:
+            head[path.rsplit("/", 1)[0]] = batch.column("TensorSliceSelection:indices").to_pylist()[0][0]["index"]
+    assert len(head) == 2
+    for view, h in head.items():
+        enc = origin[view].rsplit("/", 1)[1]
+        steps, att = read_tensors(out, origin[view])
+        try:
+            seen, _ = read_tensors(out, f"/agents/{summary.focus_agent}/received/{enc}", "BarChart:values")
+        except ValueError:  # the agent never had that neighbour: head 0
+            assert h == 0
+            continue
+        entropy = relative_entropy(att[np.isin(steps, seen)]).mean(0)  # (H,), from float16 weights
+        assert entropy[h] <= entropy.min() + 1e-3, (enc, h, entropy)  # the file rounds: near-ties may swap
 
 
 def test_collapsed_panels_and_split_reward_plots(learned):
