@@ -1,7 +1,9 @@
 """The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
 
 Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
-one function each module offers for it; bad values end with a one-line error, not a traceback.
+one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
+ends with one line ``pamerge: error: ...`` and exit status 2, not a traceback (``--debug`` shows it);
+outputs are checked before any simulation runs.
 """
 
 from __future__ import annotations
@@ -10,13 +12,14 @@ import argparse
 import runpy
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
 from pamerge.algorithms import ALGOS
 from pamerge.config import BACKENDS, PRESETS, get_preset
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "error_line"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
               "training": "training_throughput.py",
@@ -27,9 +30,13 @@ BENCH_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (also used for ``--help`` in the README)."""
     p = argparse.ArgumentParser(prog="pamerge", description="Partial-attention QMIX for safe highway merging.")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    # --debug also after the command (pamerge train --debug ...); SUPPRESS keeps the top level's value otherwise.
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the full traceback")
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("train", help="train PA-QMIX or VQMIX")
+    t = sub.add_parser("train", parents=[debug], help="train PA-QMIX or VQMIX")
     t.add_argument("--preset", choices=sorted(PRESETS), default="small")
     t.add_argument("--algo", choices=ALGOS, default="pa-qmix")
     t.add_argument("--backend", choices=BACKENDS, default="sumo")
@@ -39,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--no-progress", action="store_true")
 
-    e = sub.add_parser("evaluate", help="evaluate policies on held-out scenario seeds")
+    e = sub.add_parser("evaluate", parents=[debug], help="evaluate policies on held-out scenario seeds")
     e.add_argument("--checkpoint", action="extend", nargs="+", default=[], metavar="[LABEL=]PATH",
                    help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
                         "by default the algorithm, so training seeds of one algorithm are pooled")
@@ -51,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)")
     e.add_argument("--out", type=Path, required=True, help="JSON file")
 
-    r = sub.add_parser("record", help="record one episode into a rerun .rrd file")
+    r = sub.add_parser("record", parents=[debug], help="record one episode into a rerun .rrd file")
     r.add_argument("--checkpoint", type=Path, default=None)
     r.add_argument("--policy", choices=("checkpoint", "idm", "random"), default="checkpoint")
     r.add_argument("--seed", type=int, default=0)
@@ -63,14 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
 
-    d = sub.add_parser("demo", help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
+    d = sub.add_parser("demo", parents=[debug], help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.add_argument("--preset", choices=sorted(PRESETS), default="small")
     d.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
 
-    b = sub.add_parser("bench", help="run a benchmark from benchmarks/")
+    b = sub.add_parser("bench", parents=[debug], help="run a benchmark from benchmarks/")
     b.add_argument("which", choices=sorted(BENCHMARKS), nargs="?", default="env")
     b.add_argument("args", nargs=argparse.REMAINDER)
     return p
@@ -86,10 +93,11 @@ def _train(a: argparse.Namespace) -> None:
 
 def _evaluate(a: argparse.Namespace) -> None:
     from pamerge.evaluate import PolicySpec, evaluate, write_json
-    from pamerge.checkpoint import load_checkpoint
+    from pamerge.checkpoint import check_writable_file, load_checkpoint
     from pamerge.config import Preset
     from pamerge.plots import summary_table
 
+    check_writable_file(a.out, "--out")   # before any episode runs
     specs = []
     preset = get_preset(a.preset) if a.preset else None
     for arg in a.checkpoint:
@@ -150,7 +158,9 @@ def _demo(a: argparse.Namespace) -> None:
     from pamerge.plots import evaluation_comparison, summary_table, training_curves
     from pamerge.train import train
 
-    preset, out = get_preset(a.preset), a.out
+    from pamerge.checkpoint import check_writable_dir
+
+    preset, out = get_preset(a.preset), check_writable_dir(a.out, "--out")
     t0 = time.perf_counter()
     runs = {}
     for algo in ALGOS:
@@ -181,6 +191,15 @@ def _bench(a: argparse.Namespace) -> None:
     runpy.run_path(str(path), run_name="__main__")
 
 
+def error_line(err: BaseException) -> str:
+    """One line saying what went wrong: an OSError names its file and reason, others their message."""
+    if isinstance(err, OSError) and err.strerror:
+        where = " -> ".join(str(f) for f in (err.filename, err.filename2) if f is not None)
+        return f"{where}: {err.strerror}" if where else err.strerror
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``pamerge`` console script; returns the exit status."""
     from pamerge.checkpoint import CheckpointError
@@ -191,10 +210,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         handlers[a.command](a)
     except TrainingDiverged as err:
+        if a.debug:
+            raise
         print(f"pamerge: training stopped: {err}", file=sys.stderr)
         return 1
-    except (ValueError, CheckpointError, FileExistsError, FileNotFoundError, PermissionError, RuntimeError) as err:
-        print(f"pamerge: error: {err}", file=sys.stderr)
+    except (ValueError, CheckpointError, OSError, zipfile.BadZipFile, RuntimeError) as err:
+        if a.debug:
+            raise
+        print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("pamerge: interrupted; a training run can continue with --resume", file=sys.stderr)

@@ -88,9 +88,8 @@ class SumoSimulator:
         self.net = net_for(cfg)
         self._api: Any = None
         self._label: str | None = None
-        self._tmp = tempfile.TemporaryDirectory(prefix="pamerge-sumo-")
-        self._additional = Path(self._tmp.name) / "types.add.xml"
-        self._additional.write_text(vehicle_types_xml(cfg))
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._write_additional()
         self.specs: list[VehicleSpec] = []
         self._slot: dict[str, int] = {}
         self._last: Snapshot | None = None
@@ -98,7 +97,9 @@ class SumoSimulator:
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, vehicles: Sequence[VehicleSpec], seed: int, controlled: bool = True) -> Snapshot:
         """Start SUMO at t = 0 with ``vehicles`` scheduled (see :class:`pamerge.sim.Simulator`)."""
-        self.close()
+        self._stop()
+        if self._tmp is None:  # closed before: SUMO needs its additional file again
+            self._write_additional()
         sumo_home()
         binary = sumo_binary("sumo-gui" if self.gui else "sumo")
         cmd = sumo_command(binary, self.net, self._additional, self.cfg, seed)
@@ -144,8 +145,20 @@ class SumoSimulator:
         self._last = Snapshot.empty(len(self.specs), 0.0)
         return self._last
 
+    def _write_additional(self) -> None:
+        self._tmp = tempfile.TemporaryDirectory(prefix="pamerge-sumo-")
+        self._additional = Path(self._tmp.name) / "types.add.xml"
+        self._additional.write_text(vehicle_types_xml(self.cfg))
+
     def close(self) -> None:
-        """Stop SUMO; safe to call twice."""
+        """Stop SUMO and remove its temporary folder now (not at garbage collection); safe to call twice."""
+        self._stop()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def _stop(self) -> None:
+        """Stop SUMO, keeping the temporary folder for the next :meth:`start`."""
         if self._api is None:
             return
         try:
@@ -157,14 +170,14 @@ class SumoSimulator:
         self._api = None
 
     def _hand_over_libsumo(self) -> None:
-        """Another instance starts libsumo in this process: stop, and say so if used again."""
-        self.close()
+        """Another instance starts libsumo in this process: stop (keeping the folder for a restart), and say
+        so if used again."""
+        self._stop()
         self._taken_over = True
 
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
-            self.close()
-            self._tmp.cleanup()  # explicitly, so Python does not warn about an implicit cleanup
+            self.close()  # removes the folder explicitly, so Python does not warn about an implicit cleanup
         except Exception:  # noqa: BLE001
             pass
 
@@ -174,7 +187,8 @@ class SumoSimulator:
         if self._api is None:
             if getattr(self, "_taken_over", False):
                 raise RuntimeError("this SUMO simulation was closed because another libsumo simulation started "
-                                   "in this process (libsumo runs one at a time); call reset() to restart it")
+                                   "in this process (libsumo runs one simulation per process); call reset() to "
+                                   "restart it, or run several with connection='traci' or one process each")
             raise RuntimeError("the simulator is not running: call start() (MergeEnv.reset()) first")
         api, dt = self._api, self.cfg.step_length
         if accelerations:
