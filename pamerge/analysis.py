@@ -24,6 +24,12 @@ summarises one episode into ``attention_entropy_front`` and ``attention_entropy_
 relative entropy over the decisions of agents that had that neighbour (NaN when none did). Decisions
 without the neighbour are left out because the encoder then sees an all-zero history, whose keys are
 equal, so its attention is uniform by construction and says nothing about what was learned.
+In an episode loop (the network's forward pass in ``policy.act`` fills ``last_attention``)::
+
+    acc = EpisodeAttention()
+    for step in rollout(env, policy, seed):
+        acc.add(policy.agent.last_attention, neighbour_masks(step.state))
+    row.update(acc.result())    # {"attention_entropy_front": ..., "attention_entropy_opposite": ...}
 """
 
 from __future__ import annotations
