@@ -17,6 +17,7 @@ student can read the solution last.
 | :mod:`~pamerge.exercises.training` | 05 | ``check_td_target`` |
 | :mod:`~pamerge.exercises.evaluation` | 06 | ``check_paired_difference`` |
 | :mod:`~pamerge.exercises.recording` | 07 | ``check_received_weights`` |
+| :mod:`~pamerge.exercises.highway` | 08 | ``check_decision_step`` |
 
 Usage in a notebook::
 
