@@ -29,6 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from pamerge.algorithms import get_algorithm
+from pamerge.analysis import EpisodeAttention, neighbour_masks
 from pamerge.checkpoint import CheckpointError, atomic_write, check_writable_dir, load_checkpoint, save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
@@ -42,7 +43,10 @@ from pamerge.validation import BEST_RULE, VALIDATION_COLUMNS, better, read_csv, 
 
 __all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
 
-CSV_COLUMNS = ("episode", "episode_seed", *METRIC_NAMES, "epsilon", "loss", "updates", "wall_time")
+CSV_COLUMNS = ("episode", "episode_seed", *METRIC_NAMES, "attention_entropy_front", "attention_entropy_opposite",
+               "epsilon", "loss", "updates", "wall_time")
+"""Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
+for VQMIX and for an encoder no decision of the episode used."""
 
 
 class TrainingDiverged(RuntimeError):
@@ -148,8 +152,10 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
             eps = actor.epsilon = epsilon(ep, tc)
             ep_seed = episode_seed(seed, ep)
             losses: list[float] = []
+            focus = EpisodeAttention()
             j = -1
             for step in rollout(env, actor, ep_seed):
+                focus.add(learner.agent.last_attention, neighbour_masks(step.state))   # of this decision
                 if j < 0:
                     j = replay.add(ep, step.state)
                 # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
@@ -169,7 +175,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
             if target_update_due(ep, tc):
                 learner.update_target()
             m = env.episode_metrics()
-            rows.append({"episode": ep, "episode_seed": ep_seed, **m, "epsilon": eps,
+            rows.append({"episode": ep, "episode_seed": ep_seed, **m, **focus.result(), "epsilon": eps,
                          "loss": float(np.mean(losses)) if losses else float("nan"), "updates": len(losses),
                          "wall_time": round(time.perf_counter() - t_start, 3)})
             bar.set_postfix(reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}")

@@ -40,6 +40,8 @@ def test_train_tiny_preset_end_to_end(tmp_path):
     assert len(rows) == TINY.train.episodes
     assert list(rows[0]) == [c for c in CSV_COLUMNS if c != "wall_time"]
     assert any(int(r["updates"]) > 0 for r in rows)
+    front = [float(r["attention_entropy_front"]) for r in rows]   # relative entropy: 1 = uniform
+    assert all(0.0 < e <= 1.0 for e in front if e == e) and any(e == e for e in front)
     for name in ("config.json", "checkpoint.pt", "policy.pt", "best.pt", "validation.csv"):
         assert (run / name).exists()
     checks = _rows(run, "validation.csv")     # tiny: a check after every episode, one scenario each
@@ -91,6 +93,7 @@ def test_another_seed_gives_another_run(tmp_path):
     a = train(FAST, "vqmix", 1, tmp_path / "a", episodes=2, progress=False)
     b = train(FAST, "vqmix", 2, tmp_path / "b", episodes=2, progress=False)
     assert _rows(a) != _rows(b)
+    assert all(r["attention_entropy_front"] == "nan" for r in _rows(a))   # VQMIX has no attention
 
 
 def test_truncated_and_tampered_checkpoints_are_refused(tmp_path):
