@@ -77,14 +77,14 @@ ENV_CASES = [
 @pytest.mark.parametrize("call, error, match", [c[1:] for c in ENV_CASES], ids=[c[0] for c in ENV_CASES])
 def test_bad_env_input_is_refused_and_changes_nothing(env: MergeEnv, call: Callable, error: type, match: str) -> None:
     env.reset(seed=3)
-    before = (env.episode_seed, env.t, list(env.agents), env.obs_array.copy(), env.episode_metrics())
+    before = (env.episode_seed, env.t, list(env.agents), env.last_transition.obs.copy(), env.episode_metrics())
     last = env.last_transition
     with pytest.raises(error) as info:
         call(env)
     assert match in str(info.value) and "\n" not in str(info.value)
     assert env.last_transition is last
     assert (env.episode_seed, env.t, list(env.agents)) == before[:3]     # nothing moved, nothing reset
-    np.testing.assert_array_equal(env.obs_array, before[3])
+    np.testing.assert_array_equal(env.last_transition.obs, before[3])
     assert env.episode_metrics() == before[4]
     env.step({a: KEEP for a in env.agents})                              # and the episode goes on
 

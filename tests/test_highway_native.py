@@ -16,7 +16,7 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from pamerge.config import BACKENDS, ScenarioConfig
-from pamerge.env import MergeEnv
+from pamerge.env import MergeEnv, make_simulator
 from pamerge.highway import NativeHighwaySimulator
 from pamerge.highway.native import ENTRY_HEADWAY, ENTRY_SPACING, SUBSTEPS
 from pamerge.scenario import VehicleSpec
@@ -40,8 +40,8 @@ def _run(sim: NativeHighwaySimulator, steps: int, accel: float | None) -> list[S
 
 def test_backend_is_registered() -> None:
     assert "highway-native" in BACKENDS
-    env = MergeEnv(CFG, backend="highway-native")
-    assert isinstance(env.sim, NativeHighwaySimulator)
+    assert isinstance(make_simulator(CFG, "highway-native"), NativeHighwaySimulator)
+    MergeEnv(CFG, backend="highway-native").close()       # the backend string builds it too
     with pytest.raises(ValueError, match="gui=True"):
         MergeEnv(CFG, backend="highway-native", gui=True)
     with pytest.raises(ValueError, match="substeps = 0"):
@@ -162,7 +162,8 @@ def test_idm_speeds_stay_in_range_and_runs_are_deterministic() -> None:
             speeds = []
             while env.agents:
                 env.step({})
-                speeds.append(env.snapshot.v[env.snapshot.present])
+                snap = env.last_transition.snapshot
+                speeds.append(snap.v[snap.present])
             out.append(env.episode_metrics())
         finally:
             env.close()

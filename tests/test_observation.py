@@ -9,7 +9,6 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
-import pytest
 
 from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv
