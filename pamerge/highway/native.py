@@ -38,7 +38,7 @@ import numpy as np
 from pamerge.config import ScenarioConfig
 from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.scenario import VehicleSpec
-from pamerge.sim import ROAD_HIGHWAY, ROAD_RAMP, Snapshot
+from pamerge.sim import RouteTable, Snapshot
 
 __all__ = ["NativeHighwaySimulator", "SUBSTEPS", "ENTRY_SPACING", "ENTRY_HEADWAY", "ARRIVAL_EPS"]
 
@@ -84,8 +84,9 @@ class NativeHighwaySimulator:
                 raise ValueError(f"vehicles must be sorted by slot 0..N-1; position {i} holds slot {v.slot}")
             if (v.route, v.lane) not in self._road.routes:
                 raise ValueError(f"vehicle {v.name}: no route {v.route!r} starting in lane {v.lane}")
-        self._ramp_route = np.array([v.route == "M" for v in self.specs], dtype=bool)
-        self._lane = np.array([v.lane for v in self.specs], dtype=np.int64)
+        # s is x on every lane of this road (the merge road runs along +x too): no route offset.
+        self._routes = RouteTable.from_specs(self.specs, ramp_start=0.0)
+        self._ramp_route, self._lane = self._routes.ramp, self._routes.lane
         self._step_ms = step_ms = round(self.cfg.step_length * 1000)
         # Departure times in ms, as the other backends: a vehicle enters in the first step starting at or after it.
         self._depart_step = np.array([math.ceil(round(v.depart * 1000) / step_ms) for v in self.specs],
@@ -214,8 +215,7 @@ class NativeHighwaySimulator:
         snap.v[:] = np.where(p, self._speeds(), 0.0)                 # vehicles inserted this step too
         snap.a[:] = np.where(p, snap.a, 0.0)
         snap.s[:] = snap.x                                         # every lane runs along +x (native_road)
-        snap.road[:] = np.where(p & self._ramp_route & (snap.s < self.cfg.merge_position), ROAD_RAMP, ROAD_HIGHWAY)
-        snap.lane[:] = np.where(p, self._lane, 0)
+        self._routes.fill_road_and_lane(snap, self.cfg.merge_position)
         snap.fuel[:] = np.where(p, fuel_mg_per_s(snap.v, snap.a), 0.0)
         return snap
 
