@@ -50,10 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     while steps < a.steps:
         j = -1
         for step in rollout(env, actor, episodes):
-            if j < 0:
-                j = replay.add(episodes, step.state)
-            replay.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
-            j = replay.add(episodes, step.next)
+            j = replay.add_step(episodes, step, j)
             present.append(int(step.next.alive.sum()))
             steps += 1
             if step.next.done:

@@ -16,12 +16,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pamerge.config import ACCELERATIONS, N_FEATURES
 from pamerge.observation import information_states
 from pamerge.transition import Transition
+
+if TYPE_CHECKING:
+    from pamerge.runner import Step
 
 __all__ = ["ReplayBuffer", "Batch", "index_dtype"]
 
@@ -83,6 +87,15 @@ class ReplayBuffer:
         self.pos = (j + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         return j
+
+    def add_step(self, episode: int, step: "Step", index: int = -1) -> int:
+        """Store one :class:`pamerge.runner.Step`: its state (unless ``index`` already holds it; -1: not
+        yet), the joint action and what followed (``done`` = the env's ``terminated``: no bootstrap), and
+        the next state. Returns the next state's record index, to pass with the following step."""
+        if index < 0:
+            index = self.add(episode, step.state)
+        self.set_outcome(index, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
+        return self.add(episode, step.next)
 
     def set_outcome(self, index: int, actions: np.ndarray, reward: float, done: bool) -> None:
         """Attach to record ``index`` the joint action taken from it and what followed."""

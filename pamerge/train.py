@@ -156,11 +156,8 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
             j = -1
             for step in rollout(env, actor, ep_seed):
                 focus.add(learner.agent.last_attention, neighbour_masks(step.state))   # of this decision
-                if j < 0:
-                    j = replay.add(ep, step.state)
                 # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
-                replay.set_outcome(j, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
-                j = replay.add(ep, step.next)
+                j = replay.add_step(ep, step, j)
                 total_steps += 1
                 # -- learn ------------------------------------------------------------------------
                 if total_steps % tc.update_every == 0 and replay.n_transitions >= max(tc.learning_starts, 1):
