@@ -253,6 +253,9 @@ class TrainConfig:
     """Discount factor (paper: 0.99)."""
     lr: float = 1e-4
     """AdamW learning rate (paper: 1e-4)."""
+    lr_decay_to: float = 1.0
+    """Fraction of ``lr`` reached at the last episode, decaying linearly per episode (1 = constant, the
+    paper; the paper leaves the schedule open)."""
     weight_decay: float = 0.01
     """AdamW weight decay (PyTorch default)."""
     eps_start: float = 1.0
@@ -293,6 +296,8 @@ class TrainConfig:
         if not 0.0 <= self.gamma <= 1.0:
             _fail(self, "gamma", self.gamma, "must be in [0, 1]")
         _positive(self, "lr")
+        if not 0.0 < self.lr_decay_to <= 1.0:
+            _fail(self, "lr_decay_to", self.lr_decay_to, "must be in (0, 1]")
         _positive(self, "weight_decay", allow_zero=True)
         _positive(self, "grad_clip", allow_zero=True)
         _positive(self, "reward_scale")

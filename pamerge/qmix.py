@@ -27,13 +27,23 @@ from pamerge.config import ModelConfig, ScenarioConfig, TrainConfig
 from pamerge.nn import AgentQNetwork, QMixer
 from pamerge.replay import Batch
 
-__all__ = ["epsilon", "target_update_due", "td_target", "qmix_loss", "chosen_q", "greedy_q", "epsilon_greedy",
+__all__ = ["epsilon", "learning_rate", "target_update_due", "td_target", "qmix_loss", "chosen_q", "greedy_q", "epsilon_greedy",
            "EpsilonGreedyActor", "QMixLearner"]
 
 
 def epsilon(episode: int, cfg: TrainConfig) -> float:
     """Exploration probability of episode ``episode`` (0-based): ``max(eps_min, eps_start · eps_decay^e)``."""
     return max(cfg.eps_min, cfg.eps_start * cfg.eps_decay ** episode)
+
+
+def learning_rate(episode: int, cfg: TrainConfig, episodes: int | None = None) -> float:
+    """Learning rate of episode ``episode`` (0-based) of a run of ``episodes`` (default ``cfg.episodes``):
+    linear from ``lr`` at the first episode to ``lr · lr_decay_to`` at the last (constant when 1)."""
+    if cfg.lr_decay_to == 1.0:
+        return cfg.lr
+    total = episodes if episodes is not None else cfg.episodes
+    frac = min(1.0, episode / max(1, total - 1))
+    return cfg.lr * (1.0 - (1.0 - cfg.lr_decay_to) * frac)
 
 
 def target_update_due(episode: int, cfg: TrainConfig) -> bool:
@@ -106,6 +116,11 @@ class QMixLearner:
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``)."""
         return self.agent(torch.from_numpy(obs)).numpy()
+
+    def set_lr(self, lr: float) -> None:
+        """Use learning rate ``lr`` (1/step) from the next update on."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
 
     def update_target(self) -> None:
         """θ⁻ <- θ."""

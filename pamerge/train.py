@@ -35,7 +35,7 @@ from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.metrics import METRIC_NAMES
 from pamerge.policies import QMIXPolicy
-from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, target_update_due
+from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, learning_rate, target_update_due
 from pamerge.replay import ReplayBuffer
 from pamerge.runner import rollout
 from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed, validation_seeds
@@ -150,6 +150,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         for ep in bar:
             # -- one episode ------------------------------------------------------------------------
             eps = actor.epsilon = epsilon(ep, tc)
+            learner.set_lr(learning_rate(ep, tc, total))
             ep_seed = episode_seed(seed, ep)
             losses: list[float] = []
             focus = EpisodeAttention()

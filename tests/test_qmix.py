@@ -124,3 +124,16 @@ def test_state_dict_round_trip_and_mismatch_error():
                         TrainConfig(), attention=True)
     with pytest.raises(ValueError, match="does not fit"):
         other.load_state_dict(a.state_dict())
+
+
+def test_learning_rate_schedule_is_linear_and_constant_by_default():
+    from pamerge.qmix import learning_rate
+
+    paper = TrainConfig()
+    assert all(learning_rate(e, paper) == paper.lr for e in (0, 10, 999))          # the paper: constant
+    cfg = TrainConfig(episodes=11, lr=1e-3, lr_decay_to=0.1)
+    assert learning_rate(0, cfg) == pytest.approx(1e-3) and learning_rate(10, cfg) == pytest.approx(1e-4)
+    assert learning_rate(5, cfg) == pytest.approx(0.55e-3) and learning_rate(50, cfg) == pytest.approx(1e-4)
+    assert learning_rate(10, cfg, episodes=21) == pytest.approx(0.55e-3)            # --episodes overrides
+    with pytest.raises(ValueError, match="lr_decay_to"):
+        TrainConfig(lr_decay_to=0.0)
