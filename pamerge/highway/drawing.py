@@ -12,7 +12,44 @@ import numpy as np
 
 from pamerge.config import ScenarioConfig
 
-__all__ = ["render_road", "episode_frames", "save_gif"]
+__all__ = ["RoadDrawing", "render_road", "episode_frames", "save_gif"]
+
+
+class RoadDrawing:
+    """What both highway-env backends share about their road: closing it, its lane shapes, drawing it.
+
+    A backend sets ``cfg`` and ``_road`` (an object with ``.road``, the highway-env ``Road``, and
+    ``.lane_shapes()``; None when stopped) and implements :meth:`_new_road`.
+    """
+
+    cfg: ScenarioConfig
+    _road: Any = None
+
+    def _new_road(self) -> Any:
+        """A fresh road of ``cfg`` (for the lane shapes of a simulator that is not running)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Drop the road and its vehicles; safe to call twice."""
+        self._running = False
+        self._road = None
+        self._veh: list[Any] = []
+
+    def lane_shapes(self) -> dict[str, np.ndarray]:
+        """Centre lines of all lanes in the SUMO frame, ``{"hw_0", "hw_1", "ramp_0": (P, 2)}``, m."""
+        return (self._road if self._road is not None else self._new_road()).lane_shapes()
+
+    def render(self, width: int = 1000, height: int = 150, scaling: float = 2.5,
+               centre: tuple[float, float] | None = None) -> np.ndarray:
+        """The current frame drawn by highway-env's own road and vehicle graphics (pygame, off screen).
+
+        Returns an ``(height, width, 3)`` uint8 RGB image; ``scaling`` is px per m and ``centre`` the
+        SUMO-frame point (m) in the middle of the image (default: the middle of the highway near the
+        merge). Works headless: set ``SDL_VIDEODRIVER=dummy`` if pygame complains about a display.
+        """
+        if self._road is None:
+            raise RuntimeError("nothing to draw: call start() first")
+        return render_road(self._road.road, self.cfg, width, height, scaling, centre)
 
 
 def render_road(road: Any, cfg: ScenarioConfig, width: int = 1000, height: int = 150, scaling: float = 2.5,

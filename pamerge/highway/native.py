@@ -36,6 +36,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pamerge.config import ScenarioConfig
+from pamerge.highway.drawing import RoadDrawing
 from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.scenario import VehicleSpec
 from pamerge.sim import RouteTable, Snapshot
@@ -52,7 +53,7 @@ ARRIVAL_EPS = 0.1
 """A vehicle arrives once its front is within this distance of the end of the highway, m."""
 
 
-class NativeHighwaySimulator:
+class NativeHighwaySimulator(RoadDrawing):
     """The merge in highway-env with highway-env's own dynamics (see the module docstring)."""
 
     def __init__(self, cfg: ScenarioConfig, substeps: int = SUBSTEPS) -> None:
@@ -97,12 +98,6 @@ class NativeHighwaySimulator:
         self._k = 0
         self._running = True
         return Snapshot.empty(n, 0.0)
-
-    def close(self) -> None:
-        """Drop the road and its vehicles; safe to call twice."""
-        self._running = False
-        self._road = None
-        self._veh = []
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, accelerations: Mapping[int, float]) -> Snapshot:
@@ -219,20 +214,8 @@ class NativeHighwaySimulator:
         snap.fuel[:] = np.where(p, fuel_mg_per_s(snap.v, snap.a), 0.0)
         return snap
 
-    # -- drawing -----------------------------------------------------------------------------------
-    def lane_shapes(self) -> dict[str, np.ndarray]:
-        """Centre lines of all lanes in the SUMO frame, ``{"hw_0", "hw_1", "ramp_0": (P, 2)}``, m."""
-        if self._road is None:
-            from pamerge.highway import native_road as nr
+    # -- drawing (close, lane_shapes and render come from RoadDrawing) -------------------------------
+    def _new_road(self) -> Any:
+        from pamerge.highway import native_road as nr
 
-            return nr.NativeMergeRoad(self.cfg).lane_shapes()
-        return self._road.lane_shapes()
-
-    def render(self, width: int = 1000, height: int = 150, scaling: float = 2.5,
-               centre: tuple[float, float] | None = None) -> np.ndarray:
-        """The current frame drawn by highway-env's own graphics (see :func:`pamerge.highway.drawing.render_road`)."""
-        if self._road is None:
-            raise RuntimeError("nothing to draw: call start() first")
-        from pamerge.highway.drawing import render_road
-
-        return render_road(self._road.road, self.cfg, width, height, scaling, centre)
+        return nr.NativeMergeRoad(self.cfg)

@@ -39,6 +39,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pamerge.config import ScenarioConfig
+from pamerge.highway.drawing import RoadDrawing
 from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.highway.traffic_rules import (AGENT, IDM, NONE, POSITION_EPS, MergeRules, insertion_ok, leaders,
                                            merge_permission)
@@ -48,7 +49,7 @@ from pamerge.sim import RouteTable, Snapshot
 __all__ = ["HighwaySimulator"]
 
 
-class HighwaySimulator:
+class HighwaySimulator(RoadDrawing):
     """The merge scenario in highway-env (see the module docstring). ``highway_env`` is imported on first use."""
 
     def __init__(self, cfg: ScenarioConfig) -> None:
@@ -101,12 +102,6 @@ class HighwaySimulator:
         self._running = True
         self._last = Snapshot.empty(n, 0.0)
         return self._last
-
-    def close(self) -> None:
-        """Drop the road and its vehicles; safe to call twice."""
-        self._running = False
-        self._road = None
-        self._veh = []
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, accelerations: Mapping[int, float]) -> Snapshot:
@@ -276,25 +271,8 @@ class HighwaySimulator:
         snap.fuel[:] = np.where(p, fuel_mg_per_s(snap.v, snap.a), 0.0)
         return snap
 
-    # -- drawing -----------------------------------------------------------------------------------
-    def lane_shapes(self) -> dict[str, np.ndarray]:
-        """Centre lines of all lanes in the SUMO frame, ``{"hw_0", "hw_1", "ramp_0": (P, 2)}``, m."""
-        if self._road is None:
-            from pamerge.highway import road as hw
+    # -- drawing (close, lane_shapes and render come from RoadDrawing) -------------------------------
+    def _new_road(self) -> Any:
+        from pamerge.highway import road as hw
 
-            return hw.MergeRoad(self.cfg).lane_shapes()
-        return self._road.lane_shapes()
-
-    def render(self, width: int = 1000, height: int = 150, scaling: float = 2.5,
-               centre: tuple[float, float] | None = None) -> np.ndarray:
-        """The current frame drawn by highway-env's own road and vehicle graphics (pygame, off screen).
-
-        Returns an ``(height, width, 3)`` uint8 RGB image; ``scaling`` is px per m and ``centre`` the
-        SUMO-frame point (m) in the middle of the image (default: the middle of the highway near the
-        merge). Works headless: set ``SDL_VIDEODRIVER=dummy`` if pygame complains about a display.
-        """
-        if self._road is None:
-            raise RuntimeError("nothing to draw: call start() first")
-        from pamerge.highway.drawing import render_road
-
-        return render_road(self._road.road, self.cfg, width, height, scaling, centre)
+        return hw.MergeRoad(self.cfg)
