@@ -27,9 +27,12 @@ on), so its ``reward`` is the return the agents received.
 ``reset(seed=..., options={"vehicles": [VehicleSpec, ...]})`` replaces the sampled vehicles by
 hand-built ones (tests, lessons); without it the seed's Table II draw is used.
 
-For learning code: :meth:`state` is the mixer's global state, :attr:`obs_array` the ``(N, obs_dim)``
-information states, :attr:`alive` the ``(N,)`` mask of slots in the network and :attr:`state_space` the
-``Box`` of :meth:`state`.
+For learning code: :meth:`step_slots` is the array-level step (an ``(N,)`` action array by slot in, a
+:class:`~pamerge.transition.Transition` out; the env decides ``terminated`` / ``truncated`` there, once),
+:attr:`last_transition` the latest one (also after ``reset``), and :func:`pamerge.runner.rollout` the one
+episode loop over it. :meth:`state` is the mixer's global state and :attr:`state_space` its ``Box``;
+``snapshot_hooks`` observe every simulation step. The arrays behind them (``obs_array``, ``alive``,
+``history``, ``snapshot``, ``sim``) are the env's own: read a ``Transition`` instead.
 
 ``controller="idm"`` runs the IDM baseline: the simulator drives every vehicle, actions must be empty,
 and every quantity (reward terms, metrics) is measured exactly as for a learned policy.
