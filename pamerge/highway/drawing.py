@@ -29,6 +29,17 @@ class RoadDrawing:
         """A fresh road of ``cfg`` (for the lane shapes of a simulator that is not running)."""
         raise NotImplementedError
 
+    @staticmethod
+    def _checked_specs(vehicles: Any, routes: Any) -> list[Any]:
+        """``vehicles`` as a list, checked: sorted by slot 0..N-1, each on a ``(route, lane)`` in ``routes``."""
+        specs = list(vehicles)
+        for i, v in enumerate(specs):
+            if v.slot != i:
+                raise ValueError(f"vehicles must be sorted by slot 0..N-1; position {i} holds slot {v.slot}")
+            if (v.route, v.lane) not in routes:
+                raise ValueError(f"vehicle {v.name}: no route {v.route!r} starting in lane {v.lane}")
+        return specs
+
     def close(self) -> None:
         """Drop the road and its vehicles; safe to call twice."""
         self._running = False

@@ -78,13 +78,8 @@ class NativeHighwaySimulator(RoadDrawing):
         self._nr = nr
         self._road = nr.NativeMergeRoad(self.cfg, np.random.RandomState(int(seed) % 2**32))
         self.controlled = bool(controlled)
-        self.specs = list(vehicles)
+        self.specs = self._checked_specs(vehicles, self._road.routes)
         n = len(self.specs)
-        for i, v in enumerate(self.specs):
-            if v.slot != i:
-                raise ValueError(f"vehicles must be sorted by slot 0..N-1; position {i} holds slot {v.slot}")
-            if (v.route, v.lane) not in self._road.routes:
-                raise ValueError(f"vehicle {v.name}: no route {v.route!r} starting in lane {v.lane}")
         # s is x on every lane of this road (the merge road runs along +x too): no route offset.
         self._routes = RouteTable.from_specs(self.specs, ramp_start=0.0)
         self._ramp_route, self._lane = self._routes.ramp, self._routes.lane

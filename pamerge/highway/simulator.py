@@ -73,13 +73,8 @@ class HighwaySimulator(RoadDrawing):
         self._hw = hw
         self._road = hw.MergeRoad(cfg, np.random.RandomState(int(seed) % 2**32))
         self.controlled = bool(controlled)
-        self.specs = list(vehicles)
+        self.specs = self._checked_specs(vehicles, self._road.paths)
         n = len(self.specs)
-        for i, v in enumerate(self.specs):
-            if v.slot != i:
-                raise ValueError(f"vehicles must be sorted by slot 0..N-1; position {i} holds slot {v.slot}")
-            if (v.route, v.lane) not in self._road.paths:
-                raise ValueError(f"vehicle {v.name}: no route {v.route!r} starting in lane {v.lane}")
         self._path = [self._road.paths[(v.route, v.lane)] for v in self.specs]
         keys = list(self._road.paths)
         self._path_id = np.array([keys.index((v.route, v.lane)) for v in self.specs], dtype=np.int64)  # (N,)
