@@ -1,5 +1,9 @@
 """The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
 
+``pamerge train --set SECTION.FIELD=VALUE`` (repeatable) changes one field of the preset
+(:func:`apply_overrides`), e.g. ``--set model.history_features=relative``; the run's ``config.json`` and
+checkpoints hold the changed preset, so ``evaluate``, ``record`` and ``load_policy`` rebuild that network.
+
 Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
 one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
 ends with one line ``pamerge: error: ...`` and exit status 2, not a traceback (``--debug`` shows it);
@@ -9,24 +13,92 @@ outputs are checked before any simulation runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import typing
 import runpy
 import sys
 import time
 import zipfile
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from pamerge.algorithms import ALGOS
-from pamerge.config import BACKENDS, PRESETS, get_preset
+from pamerge.config import BACKENDS, PRESETS, Preset, get_preset
 from pamerge.shipped import candidates, shipped_dir
 
-__all__ = ["main", "build_parser", "error_line"]
+__all__ = ["main", "build_parser", "error_line", "apply_overrides", "OVERRIDE_SECTIONS"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
               "training": "training_throughput.py",
               "record": "record_overhead.py"}
 BENCH_DIR = shipped_dir("benchmarks")  # beside pamerge/ in a checkout, <prefix>/share/pamerge/ when installed
+
+
+OVERRIDE_SECTIONS = ("scenario", "reward", "model", "train")
+"""The parts of a :class:`~pamerge.config.Preset` that ``--set SECTION.FIELD=VALUE`` can change."""
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _parse_value(text: str, kind: Any, where: str) -> Any:
+    """``text`` as a value of the field type ``kind`` (bool, int, float, str, or a tuple of numbers)."""
+    def fail(allowed: str) -> typing.NoReturn:
+        raise ValueError(f"--set {where}={text!r} is invalid: {allowed}")
+
+    if kind is bool:
+        if text.lower() in _TRUE + _FALSE:
+            return text.lower() in _TRUE
+        fail(f"expected true or false (or {'/'.join(_TRUE[1:])} / {'/'.join(_FALSE[1:])})")
+    if kind is int:
+        try:
+            return int(text)
+        except ValueError:
+            fail("expected an integer")
+    if kind is float:
+        try:
+            return float(text)
+        except ValueError:
+            fail("expected a number")
+    if kind is str:
+        return text
+    if typing.get_origin(kind) is tuple:  # e.g. feature_scale = 0.01,0.1,0.1,0.2
+        args = typing.get_args(kind)
+        item = args[0] if args else float
+        try:
+            return tuple(item(v) for v in text.split(","))
+        except ValueError:
+            fail("expected comma-separated numbers, e.g. 0.01,0.1,0.1,0.2")
+    fail(f"fields of type {kind} cannot be set from the command line")
+
+
+def apply_overrides(preset: Preset, overrides: Sequence[str]) -> Preset:
+    """``preset`` with each ``"SECTION.FIELD=VALUE"`` of ``overrides`` applied, in order.
+
+    ``SECTION`` is one of :data:`OVERRIDE_SECTIONS`; ``VALUE`` is parsed by the field's type (``true`` /
+    ``false`` for flags, comma-separated numbers for tuples) and checked by the section's own validation.
+    The result's name records the changes (``small+model.history_features=relative``). Bad input raises
+    ``ValueError`` naming the bad part and what is allowed.
+    """
+    parts = {name: getattr(preset, name) for name in OVERRIDE_SECTIONS}
+    for item in overrides:
+        key, eq, text = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not eq or not dot or not name:
+            raise ValueError(f"--set {item!r} is invalid: expected SECTION.FIELD=VALUE, e.g. "
+                             f"model.history_features=relative (sections: {', '.join(OVERRIDE_SECTIONS)})")
+        if section not in parts:
+            raise ValueError(f"--set {item!r}: unknown section {section!r}; choose one of {list(OVERRIDE_SECTIONS)}")
+        kind = type(parts[section])
+        hints = typing.get_type_hints(kind)
+        fields = [f.name for f in dataclasses.fields(kind)]
+        if name not in fields:
+            raise ValueError(f"--set {item!r}: {kind.__name__} has no field {name!r}; its fields: {fields}")
+        value = _parse_value(text.strip(), hints[name], key.strip())
+        parts[section] = dataclasses.replace(parts[section], **{name: value})  # validates the new value
+    if not overrides:
+        return preset
+    return Preset(name="+".join([preset.name, *(o.replace(" ", "") for o in overrides)]), **parts)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one preset field, e.g. model.history_features=relative (repeatable; sections: "
+                        + ", ".join(OVERRIDE_SECTIONS) + ")")
 
     e = sub.add_parser("evaluate", parents=[debug], help="evaluate policies on held-out scenario seeds")
     e.add_argument("--checkpoint", action="extend", nargs="+", default=[], metavar="[LABEL=]PATH",
@@ -90,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _train(a: argparse.Namespace) -> None:
     from pamerge.train import train
 
-    out = train(get_preset(a.preset), a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
+    out = train(apply_overrides(get_preset(a.preset), a.overrides), a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
                 episodes=a.episodes, progress=not a.no_progress)
     print(f"run written to {out} (metrics.csv, checkpoint.pt, policy.pt)")
 

@@ -24,6 +24,8 @@ __all__ = [
     "ACCELERATIONS",
     "BACKENDS",
     "N_FEATURES",
+    "HISTORY_FEATURES",
+    "HISTORY_NORMS",
     "obs_dim_for",
     "ScenarioConfig",
     "RewardWeights",
@@ -43,6 +45,14 @@ BACKENDS: tuple[str, ...] = ("sumo", "highway", "highway-native")
 
 #: Kinematic features per vehicle and time step: (x, y, v, a).
 N_FEATURES = 4
+
+#: What the attention encoders read of a neighbour's history (``ModelConfig.history_features``):
+#: its rows as they are (the paper) or relative to the ego vehicle's newest state (pamerge.nn.agent).
+HISTORY_FEATURES: tuple[str, ...] = ("absolute", "relative")
+
+#: How an encoder normalises a history before embedding it (``ModelConfig.history_norm``): LayerNorm over
+#: the 4 features of each row (the paper), or each feature across the window (pamerge.nn.attention).
+HISTORY_NORMS: tuple[str, ...] = ("row", "window")
 
 
 def obs_dim_for(window: int) -> int:
@@ -214,7 +224,8 @@ class RewardWeights:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Sizes of the networks (the paper gives none; chosen small so 2 CPU cores can train)."""
+    """Sizes of the networks (the paper gives none; chosen small so 2 CPU cores can train) and the encoders'
+    input representation (the defaults are the paper's)."""
 
     d_model: int = 32
     """Embedding width of the partial-attention encoders."""
@@ -230,9 +241,26 @@ class ModelConfig:
     """Hidden width of the mixer's hypernetworks."""
     feature_scale: tuple[float, float, float, float] = (0.01, 0.1, 0.1, 0.2)
     """Fixed scale applied to (x [m], y [m], v [m/s], a [m/s^2]) before the networks see them."""
+    history_features: str = "absolute"
+    """What the encoders read: ``"absolute"`` rows (x, y, v, a) (the paper) or ``"relative"`` to the ego
+    vehicle's newest state (gap, lateral offset, relative speed, relative acceleration); see
+    :class:`pamerge.nn.AgentQNetwork`. Not in the paper: an input-representation experiment (issue 14)."""
+    history_norm: str = "row"
+    """``"row"``: LayerNorm over the 4 features of each row (the paper); ``"window"``: each feature
+    standardised across the window's w + 1 steps, its mean and spread embedded alongside; see
+    :class:`pamerge.nn.PartialAttentionEncoder`. Not in the paper."""
+    positional_encoding: bool = False
+    """Add a learned per-step embedding (initialised sinusoidal) to the embedded rows, so attention can
+    tell the steps apart by position; the paper has none. Not in the paper."""
 
     def __post_init__(self) -> None:
         _check_numbers(self)
+        if self.history_features not in HISTORY_FEATURES:
+            _fail(self, "history_features", self.history_features, f"choose one of {list(HISTORY_FEATURES)}")
+        if self.history_norm not in HISTORY_NORMS:
+            _fail(self, "history_norm", self.history_norm, f"choose one of {list(HISTORY_NORMS)}")
+        if not isinstance(self.positional_encoding, bool):
+            _fail(self, "positional_encoding", self.positional_encoding, "must be True or False")
         for name in ("d_model", "n_heads", "ffn_hidden", "q_hidden", "mixer_embed", "hypernet_hidden"):
             _integer(self, name, 1, 4096)
         if self.d_model % self.n_heads:

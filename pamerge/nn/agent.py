@@ -14,6 +14,13 @@ fixed buffer ``ModelConfig.feature_scale`` (default ``(0.01, 0.1, 0.1, 0.2)``). 
 0..400 m while ``a`` is a few m/s^2; the per-row LayerNorm of the histories would otherwise be
 dominated by ``x``, and the agent's own state (which the paper feeds to the Q-head unnormalised)
 would reach the MLP at a scale of hundreds.
+
+Input-representation option (``ModelConfig.history_features``, not in the paper): ``"relative"`` feeds the
+encoders each neighbour row minus the ego vehicle's own state (:func:`relative_histories`). ``S_i`` holds
+the ego's state only at the newest step ``t``, so every row is taken relative to that one state: row ``k``
+of F becomes ``(x_k - x_i(t), y_k - y_i(t), v_k - v_i(t), a_k - a_i(t))`` -- for the front vehicle's newest
+row the gap (plus a length), the relative speed and the relative acceleration. Rows with no vehicle stay
+all-zero, as they are in ``S_i``. The own state still reaches the Q-head unchanged.
 """
 
 from __future__ import annotations
@@ -21,10 +28,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pamerge.config import N_FEATURES, ModelConfig, obs_dim_for
+from pamerge.config import HISTORY_FEATURES, N_FEATURES, ModelConfig, obs_dim_for
 from pamerge.nn.attention import PartialAttentionEncoder
 
-__all__ = ["obs_dim_for", "split_information_state", "AgentQNetwork"]
+__all__ = ["obs_dim_for", "split_information_state", "relative_histories", "AgentQNetwork"]
 
 
 def split_information_state(obs: Tensor, window: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -34,6 +41,16 @@ def split_information_state(obs: Tensor, window: int) -> tuple[Tensor, Tensor, T
         raise ValueError(f"obs has last axis {obs.shape[-1]}; window {window} needs {obs_dim_for(window)}")
     rows = obs.unflatten(-1, (1 + 2 * t, N_FEATURES))  # (..., 1 + 2T, F)
     return rows[..., 0, :], rows[..., 1:1 + t, :], rows[..., 1 + t:, :]
+
+
+def relative_histories(own: Tensor, hist: Tensor) -> Tensor:
+    """Each row of ``hist`` ``(..., T, F)`` minus the ego's newest state ``own`` ``(..., F)``.
+
+    Rows that are all zero (no vehicle then) stay zero: subtracting ``own`` from them would invent a
+    vehicle at the ego's negative position. Returns ``(..., T, F)``.
+    """
+    present = (hist != 0).any(dim=-1, keepdim=True)  # (..., T, 1)
+    return torch.where(present, hist - own.unsqueeze(-2), torch.zeros_like(hist))  # (..., T, F)
 
 
 class AgentQNetwork(nn.Module):
@@ -47,7 +64,8 @@ class AgentQNetwork(nn.Module):
     call, for recordings and teaching.
 
     Args:
-        model: sizes (``d_model``, ``n_heads``, ``ffn_hidden``, ``q_hidden``, ``feature_scale``).
+        model: sizes (``d_model``, ``n_heads``, ``ffn_hidden``, ``q_hidden``, ``feature_scale``) and the
+            encoders' input representation (``history_features``, ``history_norm``, ``positional_encoding``).
         window: ``w``.
         n_actions: ``A`` (paper: 9).
         attention: False builds VQMIX (no attention parameters).
@@ -61,11 +79,17 @@ class AgentQNetwork(nn.Module):
         self.n_actions = n_actions
         self.obs_dim = obs_dim_for(window)
         self.embed_dim = N_FEATURES + 2 * model.d_model
+        self.history_features = model.history_features
+        if self.history_features not in HISTORY_FEATURES:
+            raise ValueError(f"history_features = {self.history_features!r} is invalid: choose one of "
+                             f"{list(HISTORY_FEATURES)}")
         self.feature_scale: Tensor
         self.register_buffer("feature_scale", torch.tensor(model.feature_scale, dtype=torch.float32))  # (F,)
 
         def encoder() -> PartialAttentionEncoder:
-            return PartialAttentionEncoder(window, model.d_model, model.n_heads, model.ffn_hidden, attention)
+            return PartialAttentionEncoder(window, model.d_model, model.n_heads, model.ffn_hidden, attention,
+                                           history_norm=model.history_norm,
+                                           positional_encoding=model.positional_encoding)
 
         self.front = encoder()  # E'_F: the front vehicle's history
         self.opposite = encoder()  # E'_O: the opposite vehicle's history, separate weights
@@ -93,6 +117,8 @@ class AgentQNetwork(nn.Module):
         """``S'_i = [own, E'_F, E'_O]``: ``(..., obs_dim) -> (..., 4 + 2 D)``. Updates :attr:`last_attention`."""
         lead = obs.shape[:-1]
         own, front, opposite = split_information_state(self.scale(obs), self.window)  # (..., F), 2x (..., T, F)
+        if self.history_features == "relative":
+            front, opposite = relative_histories(own, front), relative_histories(own, opposite)
         t = self.window + 1
         e_f, a_f = self.front(front.reshape(-1, t, N_FEATURES))  # (B', D), (B', H, T, T) | None
         e_o, a_o = self.opposite(opposite.reshape(-1, t, N_FEATURES))  # (B', D), (B', H, T, T) | None

@@ -13,6 +13,17 @@ Paper, section "Attention Neural Networks": for head ``j``
 Section "Partial Attention" (eqs. 22-31): ``LN`` over the 4 features of every row, a linear
 embedding ``4 -> D``, ``MHA``, a fixed temporal weighting ``E = Z^T alpha`` with
 ``alpha = softmax(linspace(0.5, 1, w + 1))``, then ``E' = LN(E + FFN(E))``.
+
+Two options of the encoder are not in the paper; they test why its learned attention stays close to
+uniform (issue 14, :mod:`pamerge.probe`). The defaults are the paper's encoder, parameter for parameter:
+
+* ``history_norm="window"`` (:func:`window_normalise`) replaces the per-row ``LN``: each feature is
+  standardised across the window's ``T`` steps, so that the small changes within one second of driving
+  become differences of order 1 between the rows (and so between their keys), and the window's mean and
+  spread are embedded by a linear map added to every row, so nothing the paper's encoder sees is lost.
+* ``positional_encoding=True`` adds a learned per-step embedding (initialised with the sinusoidal table,
+  :func:`sinusoidal_table`) to the embedded rows: without it the attention is permutation-equivariant in
+  time and can tell the steps apart only by their content.
 """
 
 from __future__ import annotations
@@ -22,12 +33,15 @@ import math
 import torch
 from torch import Tensor, nn
 
-from pamerge.config import N_FEATURES  # kinematic features per time step: (x, y, v, a)
+from pamerge.config import HISTORY_NORMS, N_FEATURES  # N_FEATURES: (x, y, v, a) per time step
 
 __all__ = [
     "softmax_last",
     "scaled_dot_product_attention",
     "temporal_weights",
+    "sinusoidal_table",
+    "window_normalise",
+    "WINDOW_STD_FLOOR",
     "MultiHeadAttention",
     "PartialAttentionEncoder",
 ]
@@ -67,6 +81,41 @@ def temporal_weights(n_steps: int, low: float = 0.5, high: float = 1.0) -> Tenso
     if n_steps < 1:
         raise ValueError(f"n_steps = {n_steps} is invalid: must be >= 1")
     return torch.softmax(torch.linspace(low, high, n_steps), dim=0)
+
+
+WINDOW_STD_FLOOR = 0.01
+"""Smallest spread :func:`window_normalise` divides by, in the networks' scaled units (``feature_scale``:
+1 m of x, 0.1 m of y, 0.1 m/s, 0.05 m/s^2). A fixed floor rather than a learned scale: a feature constant
+over the window (y in a lane, a at a steady command) must stay 0, not become float noise blown up to 1."""
+
+
+def window_normalise(hist: Tensor, floor: float = WINDOW_STD_FLOOR) -> tuple[Tensor, Tensor]:
+    """Standardise each feature of each history across its time steps.
+
+    Args:
+        hist: ``(B, T, F)`` histories, oldest row first.
+        floor: the smallest spread divided by (see :data:`WINDOW_STD_FLOOR`).
+
+    Returns:
+        ``(rows, stats)``: ``rows`` ``(B, T, F)`` is ``(hist - mean_T) / sqrt(var_T + floor^2)``, each
+        feature with mean 0 over the window; ``stats`` ``(B, 2F)`` is ``[mean_T, std_T]``, what the rows no
+        longer hold (with it the map is invertible). An all-zero history gives zeros for both.
+    """
+    mean = hist.mean(dim=1, keepdim=True)  # (B, 1, F)
+    var = hist.var(dim=1, unbiased=False, keepdim=True)  # (B, 1, F)
+    rows = (hist - mean) / torch.sqrt(var + floor ** 2)  # (B, T, F)
+    return rows, torch.cat([mean, var.sqrt()], dim=-1).squeeze(1)  # (B, T, F), (B, 2F)
+
+
+def sinusoidal_table(n_steps: int, d_model: int) -> Tensor:
+    """The sinusoidal position table of "Attention Is All You Need": ``(T, D)``, row ``t`` holds
+    ``sin(t / 10000^(2i/D))`` in the even and ``cos`` in the odd columns (entries in [-1, 1])."""
+    pos = torch.arange(n_steps, dtype=torch.float32)[:, None]  # (T, 1)
+    freq = torch.exp(-math.log(10000.0) * torch.arange(0, d_model, 2, dtype=torch.float32) / d_model)  # (ceil(D/2),)
+    table = torch.zeros(n_steps, d_model)
+    table[:, 0::2] = torch.sin(pos * freq)
+    table[:, 1::2] = torch.cos(pos * freq[: d_model // 2])
+    return table  # (T, D)
 
 
 class MultiHeadAttention(nn.Module):
@@ -157,7 +206,15 @@ class PartialAttentionEncoder(nn.Module):
     step is skipped (``Z = X``) and the module holds no attention parameters.
 
     The multi-head attention has no positional encoding, so it is permutation-equivariant in time;
-    the order of the rows enters only through ``alpha`` (newest weighs most).
+    the order of the rows enters only through ``alpha`` (newest weighs most). And since ``Z`` has no
+    residual path, uniform attention makes every row of ``Z`` the same mean, so ``alpha`` then weighs
+    equal rows: an encoder whose attention is uniform cannot see the order of the history at all.
+
+    Options not in the paper (module docstring): ``history_norm="window"`` swaps the per-row ``LN`` for
+    :func:`window_normalise` plus a linear embedding ``2F -> D`` of the window's mean and spread, added
+    to every embedded row (module ``window_stats``; no ``input_norm``); ``positional_encoding=True``
+    adds the learned ``(T, D)`` parameter ``position`` to the embedded rows. With the defaults the
+    module's parameters, their order and its outputs are the paper's encoder's.
 
     Args:
         window: ``w``; histories have ``T = w + 1`` rows, oldest first.
@@ -165,26 +222,59 @@ class PartialAttentionEncoder(nn.Module):
         n_heads: ``H`` (unused when ``attention=False``).
         ffn_hidden: hidden width of the FFN.
         attention: build and use the ``MHA`` step.
+        history_norm: ``"row"`` (the paper) or ``"window"``.
+        positional_encoding: add a learned per-step embedding (the paper: False).
     """
 
-    def __init__(self, window: int, d_model: int, n_heads: int, ffn_hidden: int, attention: bool = True) -> None:
+    def __init__(self, window: int, d_model: int, n_heads: int, ffn_hidden: int, attention: bool = True,
+                 history_norm: str = "row", positional_encoding: bool = False) -> None:
         super().__init__()
         if window < 0:
             raise ValueError(f"window = {window} is invalid: must be >= 0")
+        if history_norm not in HISTORY_NORMS:
+            raise ValueError(f"history_norm = {history_norm!r} is invalid: choose one of {list(HISTORY_NORMS)}")
+        if not isinstance(positional_encoding, bool):
+            raise ValueError(f"positional_encoding = {positional_encoding!r} is invalid: must be True or False")
         self.window = window
         self.d_model = d_model
-        self.input_norm = nn.LayerNorm(N_FEATURES, eps=1e-5)
+        self.history_norm = history_norm
+        # Modules are created in the paper encoder's order (input_norm, embed, mha, ffn, output_norm), and
+        # the optional ones after them, so a default encoder draws the same initial weights from a seed.
+        self.input_norm: nn.LayerNorm | None = nn.LayerNorm(N_FEATURES, eps=1e-5) if history_norm == "row" else None
         self.embed = nn.Linear(N_FEATURES, d_model)
         self.mha: MultiHeadAttention | None = MultiHeadAttention(d_model, n_heads) if attention else None
         self.ffn = nn.Sequential(nn.Linear(d_model, ffn_hidden), nn.ReLU(), nn.Linear(ffn_hidden, d_model))
         self.output_norm = nn.LayerNorm(d_model, eps=1e-5)
         self.alpha: Tensor
         self.register_buffer("alpha", temporal_weights(window + 1))  # (T,), fixed, not learned
+        self.window_stats: nn.Linear | None = nn.Linear(2 * N_FEATURES, d_model) if history_norm == "window" else None
+        self.position: nn.Parameter | None = (nn.Parameter(sinusoidal_table(window + 1, d_model))  # (T, D)
+                                              if positional_encoding else None)
 
     @property
     def attention(self) -> bool:
         """Whether the ``MHA`` step is used (False for VQMIX)."""
         return self.mha is not None
+
+    @property
+    def positional_encoding(self) -> bool:
+        """Whether a per-step embedding is added to the embedded rows."""
+        return self.position is not None
+
+    def tokens(self, hist: Tensor) -> Tensor:
+        """The rows the attention reads: ``(B, T, 4) -> (B, T, D)`` (normalised, embedded, + position)."""
+        t = self.window + 1
+        if hist.ndim != 3 or hist.shape[1:] != (t, N_FEATURES):
+            raise ValueError(f"hist must be (B, {t}, {N_FEATURES}); got {tuple(hist.shape)}")
+        if self.input_norm is not None:
+            x = self.embed(self.input_norm(hist))  # (B, T, D)
+        else:
+            assert self.window_stats is not None
+            rows, stats = window_normalise(hist)  # (B, T, F), (B, 2F)
+            x = self.embed(rows) + self.window_stats(stats)[:, None, :]  # (B, T, D)
+        if self.position is not None:
+            x = x + self.position  # (B, T, D) + (T, D)
+        return x
 
     def forward(self, hist: Tensor) -> tuple[Tensor, Tensor | None]:
         """Encode a batch of histories.
@@ -195,10 +285,7 @@ class PartialAttentionEncoder(nn.Module):
         Returns:
             ``(e, attn)``: ``e`` is ``(B, D)``; ``attn`` is ``(B, H, T, T)``, or None without attention.
         """
-        t = self.window + 1
-        if hist.ndim != 3 or hist.shape[1:] != (t, N_FEATURES):
-            raise ValueError(f"hist must be (B, {t}, {N_FEATURES}); got {tuple(hist.shape)}")
-        x = self.embed(self.input_norm(hist))  # (B, T, D)
+        x = self.tokens(hist)  # (B, T, D)
         attn: Tensor | None = None
         z = x
         if self.mha is not None:
