@@ -24,6 +24,12 @@ summarises one episode into ``attention_entropy_front`` and ``attention_entropy_
 relative entropy over the decisions of agents that had that neighbour (NaN when none did). Decisions
 without the neighbour are left out because the encoder then sees an all-zero history, whose keys are
 equal, so its attention is uniform by construction and says nothing about what was learned.
+For the input-representation experiments of issue 14, :func:`experiment_table` gathers run folders
+(one list per variant, one folder per training seed) into the JSON that notebook 09 shows
+(``pamerge/pretrained/small/attention_experiments.json``): per seed, the late-training attention entropies
+from ``metrics.csv`` and, given a ``pamerge evaluate`` JSON, held-out collisions and speed;
+:func:`experiment_markdown` prints it as a table.
+
 In an episode loop (the network's forward pass in ``policy.act`` fills ``last_attention``)::
 
     acc = EpisodeAttention()
@@ -34,8 +40,12 @@ In an episode loop (the network's forward pass in ``policy.act`` fills ``last_at
 
 from __future__ import annotations
 
+import csv
+import json
+import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Iterable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -47,7 +57,8 @@ if TYPE_CHECKING:
 
 __all__ = ["ENCODERS", "SITUATIONS", "AttentionMetrics", "EpisodeAttention", "relative_entropy", "received_weight",
            "newest_weight", "oldest_weight", "weight_spread", "attention_metrics", "neighbour_masks",
-           "episode_attention_entropy", "situation_labels", "grouped_metrics"]
+           "episode_attention_entropy", "situation_labels", "grouped_metrics", "EXPERIMENT_EVAL_METRICS",
+           "experiment_table", "experiment_markdown"]
 
 ENCODERS = ("front", "opposite")
 """The two attention encoders of the utility network, by the neighbour they read."""
@@ -236,3 +247,134 @@ def grouped_metrics(trace: "EpisodeTrace", labels: np.ndarray | None = None) -> 
         group = (labels == label) & trace.alive[:k]
         out[label] = {enc: attention_metrics(trace.attention[enc][group & has[enc]]) for enc in ENCODERS}
     return out
+
+
+EXPERIMENT_EVAL_METRICS = ("collisions", "collision_free", "mean_speed", "reward")
+"""Held-out episode metrics :func:`experiment_table` averages per seed (names of ``pamerge.evaluate``)."""
+
+_ENTROPY_COLUMNS = tuple(f"attention_entropy_{enc}" for enc in ENCODERS)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _late_entropies(run: Path, last_fraction: float) -> dict[str, Any]:
+    """Mean of each entropy column over the last ``last_fraction`` of a run's ``metrics.csv`` episodes."""
+    path = run / "metrics.csv"
+    if not path.is_file():
+        raise ValueError(f"run folder {run} has no metrics.csv (give folders written by pamerge train)")
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ValueError(f"{path} has no episodes yet")
+    missing = [c for c in _ENTROPY_COLUMNS if c not in rows[0]]
+    if missing:
+        raise ValueError(f"{path} has no {missing[0]} column: it was written before the attention entropies were "
+                         f"logged (issue 14); train the run again")
+    late = rows[len(rows) - max(1, math.ceil(last_fraction * len(rows))):]  # at least one episode
+    out: dict[str, Any] = {"episodes": len(rows), "late_episodes": len(late)}
+    for col in _ENTROPY_COLUMNS:
+        vals = np.array([float(r[col]) for r in late])  # NaN: no decision had that neighbour (or VQMIX)
+        out[col] = _finite_or_none(float(np.nanmean(vals))) if np.isfinite(vals).any() else None
+    return out
+
+
+def _eval_rows(evaluation: Mapping[str, Any], run: Path) -> list[dict[str, Any]]:
+    """The held-out episodes of ``evaluation`` whose checkpoint (``source``) lies in ``run``."""
+    target = run.resolve()
+    exact, by_name = [], []
+    for rows in evaluation.get("episodes", {}).values():
+        for r in rows:
+            src = r.get("source")
+            if not src:
+                continue
+            folder = Path(src).parent
+            if folder.resolve() == target:
+                exact.append(r)
+            elif folder.name == run.name:  # evaluated from another working directory: match by folder name
+                by_name.append(r)
+    return exact or by_name
+
+
+def experiment_table(run_dirs_by_variant: Mapping[str, Sequence[Path | str]],
+                     evaluation: Mapping[str, Any] | Path | str | None = None,
+                     last_fraction: float = 0.2) -> dict[str, Any]:
+    """The attention-experiment table (issue 14) as a JSON-ready dict, from training run folders.
+
+    Args:
+        run_dirs_by_variant: ``{variant: [run folder, ...]}``, one folder (``pamerge train --out``) per
+            training seed, e.g. ``{"absolute/row": ["runs/abs-s0", "runs/abs-s1"], "relative/row": [...]}``.
+        evaluation: a ``pamerge evaluate`` result (dict or JSON path) that evaluated these runs'
+            ``policy.pt``; each run's held-out episodes are those whose checkpoint lies in its folder
+            (matched by path, else by folder name). None: no held-out columns.
+        last_fraction: the share of the last training episodes the entropies are averaged over.
+
+    Returns:
+        ``{"last_fraction", "eval_metrics", "variants": {variant: {"algo", "model", "seeds": {seed: row},
+        "mean": row}}}``; a seed's row holds ``run``, ``episodes``, ``late_episodes``, the mean
+        ``attention_entropy_front`` / ``_opposite`` over the late episodes (None where no episode had that
+        neighbour, or for VQMIX), and with an evaluation ``eval_episodes`` and the mean of each of
+        :data:`EXPERIMENT_EVAL_METRICS`; ``mean`` averages the seeds' rows (None where none has a value).
+    """
+    if not 0.0 < last_fraction <= 1.0:
+        raise ValueError(f"last_fraction = {last_fraction!r} is invalid: must be in (0, 1]")
+    if isinstance(evaluation, (str, Path)):
+        evaluation = json.loads(Path(evaluation).read_text())
+    if not run_dirs_by_variant:
+        raise ValueError("run_dirs_by_variant is empty: give {variant: [run folder, ...]}")
+    variants: dict[str, Any] = {}
+    for variant, runs in run_dirs_by_variant.items():
+        if isinstance(runs, (str, Path)) or not runs:
+            raise ValueError(f"variant {variant!r}: give a list of run folders (one per training seed), got {runs!r}")
+        seeds: dict[str, dict[str, Any]] = {}
+        info: dict[str, Any] = {}
+        for run in map(Path, runs):
+            cfg_path = run / "config.json"
+            if not cfg_path.is_file():
+                raise ValueError(f"run folder {run} has no config.json (give folders written by pamerge train)")
+            cfg = json.loads(cfg_path.read_text())
+            model = cfg["preset"]["model"]
+            rep = {k: model.get(k, default) for k, default in
+                   (("history_features", "absolute"), ("history_norm", "row"), ("positional_encoding", False))}
+            this = {"algo": cfg["algo"], "preset": cfg["preset"].get("name"), "model": rep}
+            if info and this != info:
+                raise ValueError(f"variant {variant!r} mixes runs of different configurations: {info} and {this} "
+                                 f"({run})")
+            info = this
+            seed = str(cfg["seed"])
+            if seed in seeds:
+                raise ValueError(f"variant {variant!r} has two runs with training seed {seed} ({seeds[seed]['run']} "
+                                 f"and {run})")
+            row: dict[str, Any] = {"run": str(run), **_late_entropies(run, last_fraction)}
+            if evaluation is not None:
+                eps = _eval_rows(evaluation, run)
+                row["eval_episodes"] = len(eps)
+                for m in EXPERIMENT_EVAL_METRICS:
+                    row[m] = _finite_or_none(float(np.mean([float(e[m]) for e in eps]))) if eps else None
+            seeds[seed] = row
+        keys = [*_ENTROPY_COLUMNS, *(EXPERIMENT_EVAL_METRICS if evaluation is not None else ())]
+        mean = {}
+        for k in keys:
+            vals = [r[k] for r in seeds.values() if r.get(k) is not None]
+            mean[k] = float(np.mean(vals)) if vals else None
+        variants[variant] = {**info, "seeds": dict(sorted(seeds.items(), key=lambda kv: int(kv[0]))), "mean": mean}
+    return {"last_fraction": last_fraction, "eval_metrics": list(EXPERIMENT_EVAL_METRICS) if evaluation is not None
+            else [], "variants": variants}
+
+
+def experiment_markdown(table: Mapping[str, Any]) -> str:
+    """A markdown table of :func:`experiment_table`'s result: one line per variant, seed means (rounded)."""
+    evals = list(table.get("eval_metrics", []))
+    head = ["variant", "algo", "seeds", "entropy front", "entropy opposite", *evals]
+    lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
+
+    def fmt(x: Any, digits: int = 3) -> str:
+        return "n/a" if x is None else f"{x:.{digits}f}"
+
+    for name, v in table["variants"].items():
+        m = v["mean"]
+        cells = [name, v["algo"], str(len(v["seeds"])), fmt(m["attention_entropy_front"]),
+                 fmt(m["attention_entropy_opposite"]), *(fmt(m.get(k), 2) for k in evals)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

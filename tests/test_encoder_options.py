@@ -3,11 +3,14 @@ its docstring says, and ``pamerge train --set`` carries them into a run that loa
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 
 import pytest
 import torch
 
+from pamerge.analysis import EXPERIMENT_EVAL_METRICS, experiment_markdown, experiment_table
 from pamerge.cli import apply_overrides, main
 from pamerge.config import ModelConfig, get_preset
 from pamerge.nn import AgentQNetwork, PartialAttentionEncoder, relative_histories, split_information_state
@@ -215,11 +218,23 @@ def test_bad_set_values_end_with_a_one_line_error(tmp_path, capsys, item: str, m
     assert not (tmp_path / "r").exists()  # nothing ran
 
 
-def test_a_run_trained_with_set_reloads_as_the_changed_network(tmp_path) -> None:
-    out = tmp_path / "run"
-    assert main(["train", "--preset", "tiny", "--episodes", "1", "--out", str(out), "--no-progress",
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict:
+    """Two 1-episode tiny runs (the paper's encoder and all three options) and a 1-episode evaluation."""
+    root = tmp_path_factory.mktemp("runs")
+    paper, changed = root / "paper-seed0", root / "changed-seed3"
+    assert main(["train", "--preset", "tiny", "--episodes", "1", "--out", str(paper), "--no-progress"]) == 0
+    assert main(["train", "--preset", "tiny", "--episodes", "1", "--seed", "3", "--out", str(changed), "--no-progress",
                  "--set", "model.history_features=relative", "--set", "model.history_norm=window",
                  "--set", "model.positional_encoding=true"]) == 0
+    evaluation = root / "evaluation.json"
+    assert main(["evaluate", "--preset", "tiny", "--episodes", "1", "--out", str(evaluation),
+                 "--checkpoint", f"paper={paper / 'policy.pt'}", f"changed={changed / 'policy.pt'}"]) == 0
+    return {"paper": paper, "changed": changed, "evaluation": evaluation}
+
+
+def test_a_run_trained_with_set_reloads_as_the_changed_network(runs) -> None:
+    out = runs["changed"]
     config = json.loads((out / "config.json").read_text())
     model = config["preset"]["model"]
     assert (model["history_features"], model["history_norm"], model["positional_encoding"]) == (
@@ -231,3 +246,49 @@ def test_a_run_trained_with_set_reloads_as_the_changed_network(tmp_path) -> None
     paper = AgentQNetwork(get_preset("tiny").model, policy.preset.scenario.window)
     with pytest.raises(RuntimeError):  # the weights do not fit the paper's network
         paper.load_state_dict(agent.state_dict())
+
+
+def test_experiment_table_reads_late_entropies_and_held_out_episodes(runs) -> None:
+    table = experiment_table({"absolute/row": [runs["paper"]], "relative/window+pe": [str(runs["changed"])]},
+                             runs["evaluation"])
+    assert table["last_fraction"] == 0.2 and table["eval_metrics"] == list(EXPERIMENT_EVAL_METRICS)
+    paper, changed = table["variants"]["absolute/row"], table["variants"]["relative/window+pe"]
+    assert paper["model"] == {"history_features": "absolute", "history_norm": "row", "positional_encoding": False}
+    assert changed["model"] == {"history_features": "relative", "history_norm": "window", "positional_encoding": True}
+    assert paper["algo"] == "pa-qmix" and list(changed["seeds"]) == ["3"]
+    with open(runs["changed"] / "metrics.csv", newline="") as fh:
+        last = list(csv.DictReader(fh))[-1]  # one episode: the last 20% is that episode
+    row = changed["seeds"]["3"]
+    assert row["episodes"] == row["late_episodes"] == 1
+    for enc in ("front", "opposite"):
+        want = float(last[f"attention_entropy_{enc}"])
+        assert row[f"attention_entropy_{enc}"] == (None if math.isnan(want) else pytest.approx(want))
+    held_out = json.loads(runs["evaluation"].read_text())["episodes"]["changed"]
+    assert row["eval_episodes"] == 1 and row["collisions"] == held_out[0]["collisions"]
+    assert row["mean_speed"] == pytest.approx(held_out[0]["mean_speed"])
+    assert changed["mean"]["mean_speed"] == pytest.approx(row["mean_speed"])
+    json.dumps(table, allow_nan=False)  # strict JSON: NaN became None
+    text = experiment_markdown(table)
+    assert text.splitlines()[0].startswith("| variant | algo | seeds | entropy front | entropy opposite | collisions")
+    assert "| relative/window+pe | pa-qmix | 1 |" in text
+    no_eval = experiment_table({"absolute/row": [runs["paper"]]})
+    assert no_eval["eval_metrics"] == [] and "collisions" not in no_eval["variants"]["absolute/row"]["seeds"]["0"]
+
+
+def test_experiment_table_errors_name_the_problem(runs, tmp_path) -> None:
+    with pytest.raises(ValueError, match="has no config.json"):
+        experiment_table({"x": [tmp_path]})
+    with pytest.raises(ValueError, match="mixes runs of different configurations"):
+        experiment_table({"x": [runs["paper"], runs["changed"]]})
+    with pytest.raises(ValueError, match="two runs with training seed 0"):
+        experiment_table({"x": [runs["paper"], runs["paper"]]})
+    with pytest.raises(ValueError, match="give a list of run folders"):
+        experiment_table({"x": runs["paper"]})
+    with pytest.raises(ValueError, match="last_fraction = 0 is invalid"):
+        experiment_table({"x": [runs["paper"]]}, last_fraction=0)
+    old = tmp_path / "old"  # a run from before the entropy columns existed
+    old.mkdir()
+    (old / "config.json").write_text((runs["paper"] / "config.json").read_text())
+    (old / "metrics.csv").write_text("episode,reward\n0,1.0\n")
+    with pytest.raises(ValueError, match="no attention_entropy_front column"):
+        experiment_table({"x": [old]})
