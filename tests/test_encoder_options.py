@@ -292,3 +292,30 @@ def test_experiment_table_errors_name_the_problem(runs, tmp_path) -> None:
     (old / "metrics.csv").write_text("episode,reward\n0,1.0\n")
     with pytest.raises(ValueError, match="no attention_entropy_front column"):
         experiment_table({"x": [old]})
+
+
+def test_window_normalise_exercise_checker() -> None:
+    from pamerge.exercises import NOT_DONE, solutions
+    from pamerge.exercises.attention_analysis import check_window_normalise
+
+    def answer(mean_dim=1, unbiased=False, floor_inside=True, square=True, centre=True):
+        def fn(hist, floor):
+            mean = hist.mean(mean_dim, keepdim=True)
+            var = hist.var(mean_dim, unbiased=unbiased, keepdim=True)
+            f = floor ** 2 if square else floor
+            den = torch.sqrt(var + f) if floor_inside else var.sqrt() + floor
+            return ((hist - mean) if centre else hist) / den
+        return fn
+
+    def stub(hist, floor):
+        raise NotImplementedError
+
+    assert check_window_normalise(solutions.window_normalise).passed
+    assert check_window_normalise(answer()).passed
+    for fn, words in ((stub, NOT_DONE), (answer(mean_dim=-1), "row LayerNorm"), (answer(unbiased=True), "unbiased"),
+                      (answer(floor_inside=False), "inside the square root"), (answer(square=False), "without squaring"),
+                      (answer(centre=False), "mean is not subtracted"),
+                      (lambda h, f: (h - h.mean(1, keepdim=True)) / h.std(1, unbiased=False, keepdim=True), "NaN"),
+                      (lambda h, f: h.mean(1), "keepdim")):
+        fb = check_window_normalise(fn)
+        assert not fb.passed and words in str(fb) and "Hint: " in str(fb), (words, str(fb))

@@ -18,6 +18,7 @@ student can read the solution last.
 | :mod:`~pamerge.exercises.evaluation` | 06 | ``check_paired_difference`` |
 | :mod:`~pamerge.exercises.recording` | 07 | ``check_received_weights`` |
 | :mod:`~pamerge.exercises.highway` | 08 | ``check_decision_step`` |
+| :mod:`~pamerge.exercises.attention_analysis` | 09 | ``check_window_normalise`` |
 
 Usage in a notebook::
 

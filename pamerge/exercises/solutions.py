@@ -20,7 +20,7 @@ from pamerge.nn import MultiHeadAttention, QMixer
 from pamerge.sim import Snapshot
 
 __all__ = ["velocity_term", "multihead_attention", "q_tot", "reward_by_hand", "td_target", "paired_difference",
-           "received_weights"]
+           "received_weights", "window_normalise"]
 
 
 # --- lesson 01 ---------------------------------------------------------------------------------------
@@ -81,3 +81,11 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, fl
 def received_weights(att: np.ndarray) -> np.ndarray:
     """``(M, H, T, T) -> (M, T)``: the weight each key receives, averaged over heads and queries."""
     return np.asarray(att).mean(axis=(1, 2))
+
+
+# --- lesson 09 ---------------------------------------------------------------------------------------
+def window_normalise(hist: Tensor, floor: float) -> Tensor:
+    """Each feature of ``hist`` ``(B, T, F)`` standardised over the T steps: ``(h - mean) / sqrt(var + floor^2)``."""
+    mean = hist.mean(dim=1, keepdim=True)  # (B, 1, F)
+    var = hist.var(dim=1, unbiased=False, keepdim=True)  # (B, 1, F), the population variance
+    return (hist - mean) / torch.sqrt(var + floor ** 2)  # (B, T, F)
