@@ -10,6 +10,11 @@ scenarios).
 The best policy (``best.pt``) is chosen by :func:`better`: **fewest collisions per episode, then the
 highest reward per episode; on a tie the earlier check stays**. Collisions come first because the
 paper's question is safety; the reward breaks ties between equally safe policies.
+
+Whether a run *settled* is judged by :func:`settled` on its ``validation.csv`` (:data:`SETTLED_RULE`):
+over the checks of the last 20% of training, the mean collisions per episode is at most 0.2 and no
+single check exceeds 0.4. With 5 validation scenarios a check is a coarse measure (steps of 0.2), so
+the rule asks for a low mean and no relapse, not for zero.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from pamerge.checkpoint import atomic_write
 from pamerge.env import MergeEnv
 from pamerge.runner import Actor, run_episode
 
-__all__ = ["VALIDATION_COLUMNS", "BEST_RULE", "validate", "better", "write_csv", "read_csv"]
+__all__ = ["VALIDATION_COLUMNS", "BEST_RULE", "SETTLED_RULE", "validate", "better", "settled", "write_csv", "read_csv"]
 
 VALIDATION_COLUMNS = ("episode", "scenarios", "reward", "collisions", "collision_free", "mean_speed",
                       "mean_speed_ramp", "fuel_g", "arrivals", "waiting_time", "seconds")
@@ -53,6 +58,26 @@ def better(row: Mapping[str, Any], best: Mapping[str, Any] | None) -> bool:
         return True
     c, c_best = float(row["collisions"]), float(best["collisions"])
     return c < c_best or (c == c_best and float(row["reward"]) > float(best["reward"]))
+
+
+SETTLED_RULE = ("over the validation checks of the last 20% of training: mean collisions per episode <= 0.2 "
+                "and no check above 0.4")
+"""When a run counts as settled (see :func:`settled`)."""
+
+
+def settled(rows: Sequence[Mapping[str, Any]], episodes: int, *, fraction: float = 0.2, mean_max: float = 0.2,
+            check_max: float = 0.4) -> dict[str, Any]:
+    """Judge ``validation.csv`` ``rows`` of a run of ``episodes`` under :data:`SETTLED_RULE`.
+
+    Returns ``{"checks": [collisions of each late check], "mean", "max", "settled"}``; the late checks
+    are those after episode ``(1 - fraction) * episodes``. No late check raises ``ValueError``.
+    """
+    late = [float(r["collisions"]) for r in rows if int(r["episode"]) > (1.0 - fraction) * episodes]
+    if not late:
+        raise ValueError(f"no validation check after episode {(1.0 - fraction) * episodes:g} of {episodes}; "
+                         f"validate more often (TrainConfig.validate_every)")
+    mean, worst = float(np.mean(late)), max(late)
+    return {"checks": late, "mean": mean, "max": worst, "settled": bool(mean <= mean_max and worst <= check_max)}
 
 
 def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
