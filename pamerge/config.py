@@ -347,15 +347,19 @@ PRESETS: dict[str, Preset] = {
         train=TrainConfig(episodes=3, batch_size=32, buffer_size=5_000, learning_starts=64, update_every=4,
                           checkpoint_every=1, lr=5e-4, validate_every=1, validation_episodes=1),
     ),
-    # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s. Learning choices (measured on
-    # this preset): one update per 4 env steps; rewards x0.01 in the loss and double-Q targets, without
-    # which the Q-values (r ~ +15 per step, so Q ~ 1500) diverged after ~50 episodes; faster ε decay
-    # so that 80 episodes end near ε_min.
+    # A laptop in minutes: 8 vehicles released in 30 s, episodes of 40 s. Changes against Table I, each
+    # measured on this preset (README, "Presets"): 80 episodes (paper 1000); batch 128 (256); replay
+    # 200k (1e6); lr 5e-4 (1e-4) decaying linearly to 5e-5 at the last episode (the paper gives no
+    # schedule); ε decay 0.95 per episode (0.99) so that ε reaches its floor by episode 59; one update
+    # per 4 env steps; rewards x0.01 in the loss and double-Q targets, without which the Q-values
+    # (r ~ +15 per step, so Q ~ 1500) diverged after ~50 episodes. The target refresh stays the
+    # paper's K = 4: with K = 2 and a constant lr, validation collisions did not settle (1 of 5 PA-QMIX
+    # seeds and 0 of 5 VQMIX seeds met pamerge.validation.SETTLED_RULE).
     "small": Preset(
         name="small",
         scenario=ScenarioConfig(n_vehicles=8, depart_max=30.0, max_steps=400),
         train=TrainConfig(episodes=80, batch_size=128, buffer_size=200_000, learning_starts=1_000,
-                          update_every=4, eps_decay=0.95, target_update_episodes=2, lr=5e-4,
+                          update_every=4, eps_decay=0.95, target_update_episodes=4, lr=5e-4, lr_decay_to=0.1,
                           checkpoint_every=10, reward_scale=0.01, double_q=True, validate_every=5,
                           validation_episodes=5),
     ),
