@@ -162,10 +162,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _resume_mismatch(preset: Preset, out: Path) -> str | None:
+    """For ``--resume``: the ``--set`` options that would rebuild the preset recorded in ``out/config.json``
+    (None if it matches, or there is no readable record: then train's own check speaks)."""
+    try:
+        recorded = json.loads((out / "config.json").read_text())["preset"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    built = json.loads(json.dumps(preset.to_dict()))  # tuples -> lists, as in the file
+    diff = [f"{section}.{name}={','.join(map(str, v)) if isinstance(v, list) else v}"
+            for section in OVERRIDE_SECTIONS if isinstance(recorded.get(section), dict)
+            for name, v in recorded[section].items() if built[section].get(name) != v]
+    return " ".join(f"--set {d}" for d in diff) if diff else None
+
+
 def _train(a: argparse.Namespace) -> None:
     from pamerge.train import train
 
-    out = train(apply_overrides(get_preset(a.preset), a.overrides), a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
+    preset = apply_overrides(get_preset(a.preset), a.overrides)
+    if a.resume:
+        need = _resume_mismatch(preset, a.out)
+        if need:
+            raise ValueError(f"--resume: the run in {a.out} was trained with a different {a.preset!r} preset; "
+                             f"resume with the same options: {need}")
+    out = train(preset, a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
                 episodes=a.episodes, progress=not a.no_progress)
     print(f"run written to {out} (metrics.csv, checkpoint.pt, policy.pt)")
 

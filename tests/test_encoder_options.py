@@ -248,6 +248,18 @@ def test_a_run_trained_with_set_reloads_as_the_changed_network(runs) -> None:
         paper.load_state_dict(agent.state_dict())
 
 
+def test_resume_without_the_same_set_options_names_them(runs, capsys) -> None:
+    out = runs["changed"]
+    before = (out / "metrics.csv").read_text()
+    assert main(["train", "--preset", "tiny", "--seed", "3", "--episodes", "2", "--out", str(out), "--resume",
+                 "--no-progress", "--set", "model.history_norm=window"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pamerge: error: --resume: the run in ") and err.count("\n") == 1
+    assert "--set model.history_features=relative --set model.positional_encoding=True" in err
+    assert "history_norm" not in err  # that one was given
+    assert (out / "metrics.csv").read_text() == before  # nothing ran
+
+
 def test_experiment_table_reads_late_entropies_and_held_out_episodes(runs) -> None:
     table = experiment_table({"absolute/row": [runs["paper"]], "relative/window+pe": [str(runs["changed"])]},
                              runs["evaluation"])
