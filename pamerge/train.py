@@ -60,6 +60,20 @@ def _policy_payload(algo: str, preset: Preset, seed: int, learner: QMixLearner, 
             "agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict(), **extra}
 
 
+def _same_configuration(saved: Any, config: dict[str, Any]) -> bool:
+    """Whether a checkpoint's run configuration is ``config``. Presets compare as :class:`Preset` objects,
+    so a field added to the configs after the checkpoint was written (read back at its default) is not
+    a change, and a run started by an older pamerge resumes."""
+    if not isinstance(saved, dict) or set(saved) != set(config):
+        return False
+    try:
+        if Preset.from_dict(saved["preset"]) != Preset.from_dict(config["preset"]):
+            return False
+    except (TypeError, ValueError):
+        return False
+    return all(saved[k] == config[k] for k in config if k != "preset")
+
+
 def _load_replay(path: Path) -> ReplayBuffer:
     """The replay memory saved beside a checkpoint; a missing or damaged file is a :class:`CheckpointError`."""
     try:
@@ -98,7 +112,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
     if resume:
         ck = load_checkpoint(ckpt_path)
-        if ck.get("config") != config:
+        if not _same_configuration(ck.get("config"), config):
             raise CheckpointError(f"{ckpt_path} was written by a different run configuration; "
                                   f"resume with the same preset, algo, seed and backend")
         if total < int(ck["episode"]):

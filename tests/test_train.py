@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pamerge.checkpoint import CheckpointError, load_checkpoint
+from pamerge.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pamerge.config import PRESETS, Preset, ScenarioConfig
 from pamerge.policies import load_policy
 from pamerge.qmix import QMixLearner
@@ -119,6 +119,23 @@ def test_resume_refuses_another_configuration(tmp_path):
         train(FAST, "pa-qmix", 1, run, episodes=2, resume=True, progress=False)
     with pytest.raises(FileExistsError):
         train(FAST, "pa-qmix", 0, run, episodes=2, progress=False)
+
+
+def test_resume_accepts_a_checkpoint_written_before_a_config_field_existed(tmp_path):
+    # A run started by an older pamerge has no record of fields added since (here: a ModelConfig field);
+    # they read back at their defaults, so the configuration is the same and the run resumes.
+    run = train(FAST, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
+    ck = load_checkpoint(run / "checkpoint.pt")
+    del ck["config"]["preset"]["model"]["positional_encoding"]
+    save_checkpoint(run / "checkpoint.pt", ck)
+    train(FAST, "pa-qmix", 0, run, episodes=2, resume=True, progress=False)
+    assert len(list(csv.DictReader(open(run / "metrics.csv")))) == 2
+    # a recorded value that differs is still a different run
+    ck = load_checkpoint(run / "checkpoint.pt")
+    ck["config"]["preset"]["train"]["lr"] = 1.0
+    save_checkpoint(run / "checkpoint.pt", ck)
+    with pytest.raises(CheckpointError, match="different run configuration"):
+        train(FAST, "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
