@@ -197,8 +197,9 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
                 learner.agent.train()
                 val_rows.append(row)
                 write_csv(out / "validation.csv", VALIDATION_COLUMNS, val_rows)
-                if better(row, best):
-                    best = {"episode": ep + 1, "collisions": row["collisions"], "reward": row["reward"]}
+                if better(row, best, sc.v_min):
+                    best = {"episode": ep + 1, "collisions": row["collisions"], "reward": row["reward"],
+                            "mean_speed": row["mean_speed"]}
                     save_checkpoint(out / "best.pt", _policy_payload(algo, preset, seed, learner, ep + 1,
                                                                      kind="best", rule=BEST_RULE, validation=row))
             if (ep + 1) % tc.checkpoint_every == 0 or ep + 1 == total:

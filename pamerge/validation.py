@@ -7,9 +7,12 @@ the first ``TrainConfig.validation_episodes`` validation scenarios of :func:`pam
 seeds. Each check is one row of ``validation.csv`` (:data:`VALIDATION_COLUMNS`: means over the
 scenarios).
 
-The best policy (``best.pt``) is chosen by :func:`better`: **fewest collisions per episode, then the
-highest reward per episode; on a tie the earlier check stays**. Collisions come first because the
-paper's question is safety; the reward breaks ties between equally safe policies.
+The best policy (``best.pt``) is chosen by :func:`better`: **a check whose mean speed is below
+``v_min`` (vehicles standing: no collision because nobody drives) ranks below every check that drives;
+then fewest collisions per episode, then the highest reward per episode; on a tie the earlier check
+stays**. Collisions come first because the paper's question is safety; the reward breaks ties between
+equally safe policies. The speed condition was added after a VQMIX run's early policy that kept every
+vehicle at 0.3 m/s (0 collisions, reward -2533) won over every later policy that drove.
 
 Whether a run *settled* is judged by :func:`settled` on its ``validation.csv`` (:data:`SETTLED_RULE`):
 over the checks of the last 20% of training, the mean collisions per episode is at most 0.2 and no
@@ -37,7 +40,8 @@ VALIDATION_COLUMNS = ("episode", "scenarios", "reward", "collisions", "collision
 """Columns of ``validation.csv``: ``episode`` = training episodes done; the metrics are means over the
 validation scenarios; ``seconds`` = wall time of the check."""
 
-BEST_RULE = "fewest validation collisions per episode, then highest validation reward; ties keep the earlier"
+BEST_RULE = ("checks with mean speed below v_min rank last; then fewest validation collisions per episode, "
+             "then highest validation reward; ties keep the earlier")
 """How ``best.pt`` is chosen (also stored in it)."""
 
 
@@ -52,10 +56,18 @@ def validate(env: MergeEnv, policy: Actor, seeds: Sequence[int], episode: int) -
     return row
 
 
-def better(row: Mapping[str, Any], best: Mapping[str, Any] | None) -> bool:
-    """Whether validation ``row`` beats ``best`` (None: nothing yet) under :data:`BEST_RULE`."""
+def better(row: Mapping[str, Any], best: Mapping[str, Any] | None, min_speed: float = 0.0) -> bool:
+    """Whether validation ``row`` beats ``best`` (None: nothing yet) under :data:`BEST_RULE`.
+
+    ``min_speed`` is ``v_min`` (m/s): a check whose ``mean_speed`` is below it only beats another such
+    check. A ``row`` or ``best`` without ``mean_speed`` (a ``best`` written before the rule had it) counts as driving.
+    """
     if best is None:
         return True
+    drives = float(row.get("mean_speed", min_speed)) >= min_speed
+    best_drives = float(best.get("mean_speed", min_speed)) >= min_speed
+    if drives != best_drives:
+        return drives
     c, c_best = float(row["collisions"]), float(best["collisions"])
     return c < c_best or (c == c_best and float(row["reward"]) > float(best["reward"]))
 

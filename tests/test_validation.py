@@ -6,7 +6,8 @@ from pamerge.validation import better, settled
 
 
 def _rows(collisions, every=5):
-    return [{"episode": every * (k + 1), "collisions": c, "reward": 100.0} for k, c in enumerate(collisions)]
+    return [{"episode": every * (k + 1), "collisions": c, "reward": 100.0, "mean_speed": 20.0}
+            for k, c in enumerate(collisions)]
 
 
 def test_better_prefers_fewer_collisions_then_more_reward_and_keeps_the_earlier_on_a_tie():
@@ -16,6 +17,18 @@ def test_better_prefers_fewer_collisions_then_more_reward_and_keeps_the_earlier_
     assert better({"collisions": 0.2, "reward": 101.0}, best)
     assert not better({"collisions": 0.2, "reward": 100.0}, best)
     assert better({"collisions": 1.0, "reward": -5.0}, None)
+
+
+def test_a_check_that_stands_still_ranks_below_every_check_that_drives():
+    # An early VQMIX policy kept every vehicle at 0.3 m/s: no collision, because nobody drove.
+    standing = {"collisions": 0.0, "reward": -2533.0, "mean_speed": 0.3}
+    driving = {"collisions": 0.4, "reward": 4000.0, "mean_speed": 22.0}
+    assert better(driving, standing, min_speed=2.0)
+    assert not better(standing, driving, min_speed=2.0)
+    assert better(standing, None, min_speed=2.0)                  # something is kept from the first check on
+    assert better({**standing, "reward": 0.0}, standing, min_speed=2.0)   # among standing checks: the usual rule
+    assert better(standing, {"collisions": 0.2, "reward": 1.0}, min_speed=2.0) is False   # old best: drives
+    assert better(standing, driving)                              # min_speed 0: the plain rule
 
 
 def test_settled_reads_only_the_last_fifth_of_training():
