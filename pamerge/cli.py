@@ -52,7 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", action="extend", nargs="+", default=[], metavar="[LABEL=]PATH",
                    help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
                         "by default the algorithm, so training seeds of one algorithm are pooled")
-    e.add_argument("--policy", nargs="+", default=[], help="baselines to add: idm random")
+    e.add_argument("--policy", nargs="+", default=[],
+                   help="baselines to add: idm (SUMO's stock IDM, yields at the merge), idm-blind (IDM from the "
+                        "front vehicle only, through the agents' interface: can crash), idm-fast (stock IDM "
+                        "with desired speed v_max), random. The table reports collisions under both criteria "
+                        "(collisions_overlap, collisions_mingap; see pamerge.evaluate)")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help="scenario to evaluate on (default: the first checkpoint's, else small)")
@@ -114,7 +118,7 @@ def _evaluate(a: argparse.Namespace) -> None:
             raise ValueError(f"policy {name!r} comes from a checkpoint: pass --checkpoint PATH instead")
         specs.append(PolicySpec(name))
     if not specs:
-        raise ValueError("nothing to evaluate: give --checkpoint PATH and/or --policy idm random")
+        raise ValueError("nothing to evaluate: give --checkpoint PATH and/or --policy idm idm-blind idm-fast random")
     if a.causes:
         from pamerge.collisions import evaluate_with_causes
 

@@ -111,20 +111,19 @@ def evaluate_with_causes(specs: Sequence[Any], preset: Any, episodes: int, backe
     """
     from tqdm.auto import tqdm
 
-    from pamerge.env import MergeEnv
-    from pamerge.evaluate import summarise
-    from pamerge.runner import run_episode
+    from pamerge.evaluate import run_scored_episode, summarise
+    from pamerge.policies import make_env
     from pamerge.seeds import eval_seeds
 
     seeds = eval_seeds(episodes)
     rows: dict[str, list[dict]] = {}
     with tqdm(total=len(specs) * len(seeds), disable=not progress, desc=f"evaluate ({backend})") as bar:
         for spec in specs:
-            policy = spec.build(seed=0, n_actions=preset.scenario.n_actions)
-            env = MergeEnv(preset.scenario, preset.reward, backend, controller=policy.controller)
+            policy = spec.build(seed=0, n_actions=preset.scenario.n_actions, scenario=preset.scenario)
+            env = make_env(policy, preset.scenario, preset.reward, backend)
             try:
                 for s in seeds:
-                    row = run_episode(env, policy, s)
+                    row = run_scored_episode(env, policy, s)
                     row["source"] = spec.checkpoint or spec.name
                     row["causes"] = episode_collision_causes(env)
                     rows.setdefault(spec.key, []).append(row)
@@ -143,7 +142,7 @@ def classify_rows(rows: Sequence[dict], preset: Any, backend: str, policy_of: Ca
     ``policy_of(row)`` builds the row's policy (e.g. from ``row["source"]``). Episodes are deterministic:
     a re-run whose collision count differs from the row's raises ``RuntimeError``.
     """
-    from pamerge.env import MergeEnv
+    from pamerge.policies import make_env
     from pamerge.runner import run_episode
 
     out, envs = [], {}
@@ -152,13 +151,13 @@ def classify_rows(rows: Sequence[dict], preset: Any, backend: str, policy_of: Ca
             row = dict(row, causes=[])
             if row["collisions"] > 0:
                 policy = policy_of(row)
-                env = envs.get(policy.controller)
+                key = (policy.controller, policy.scenario(preset.scenario))
+                env = envs.get(key)
                 if env is None:
                     for e in envs.values():      # libsumo: one simulation per process
                         e.close()
-                    envs = {policy.controller: MergeEnv(preset.scenario, preset.reward, backend,
-                                                        controller=policy.controller)}
-                    env = envs[policy.controller]
+                    envs = {key: make_env(policy, preset.scenario, preset.reward, backend)}
+                    env = envs[key]
                 again = run_episode(env, policy, int(row["seed"]))
                 if again["collisions"] != row["collisions"]:
                     raise RuntimeError(f"seed {row['seed']} of {row.get('source')}: {again['collisions']} collisions "

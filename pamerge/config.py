@@ -23,6 +23,8 @@ from typing import Any
 __all__ = [
     "ACCELERATIONS",
     "BACKENDS",
+    "COLLISION_CRITERIA",
+    "WAITING_READINGS",
     "N_FEATURES",
     "obs_dim_for",
     "ScenarioConfig",
@@ -40,6 +42,14 @@ ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 
 #: Simulators that can run the merge: SUMO, highway-env mirroring SUMO's dynamics ("highway"), and
 #: highway-env with its own dynamics ("highway-native", pamerge.highway.native).
 BACKENDS: tuple[str, ...] = ("sumo", "highway", "highway-native")
+
+#: What counts as a collision (``ScenarioConfig.collision_criterion``): "overlap", the vehicles' bodies
+#: touch (SUMO ``--collision.mingap-factor 0``); "mingap", SUMO's default: a gap below the follower's
+#: minGap (2.5 m) counts too (factor 1; junction collisions are shape overlaps under both).
+COLLISION_CRITERIA: tuple[str, ...] = ("overlap", "mingap")
+
+#: Readings of the paper's waiting term (``RewardWeights.waiting_reading``), see :mod:`pamerge.reward`.
+WAITING_READINGS: tuple[str, ...] = ("per_step", "cumulative")
 
 #: Kinematic features per vehicle and time step: (x, y, v, a).
 N_FEATURES = 4
@@ -139,6 +149,18 @@ class ScenarioConfig:
     """Minimum allowed speed, m/s: time spent below it counts as waiting (paper leaves it open)."""
     v_max: float = 30.0
     """Speed cap, m/s: the lane speed limit; commanded speeds are clipped to [0, v_max]."""
+    idm_desired_speed: float | None = None
+    """Desired speed of the simulator-driven IDM vehicles (``controller="idm"``), m/s; None: ``v_desired``
+    (the paper's baseline). The ``idm-fast`` baseline sets it to ``v_max``, the agents' speed cap."""
+    collision_criterion: str = "overlap"
+    """What counts as a collision and ends the episode: ``"overlap"`` (bodies touch: pamerge's default,
+    SUMO ``--collision.mingap-factor 0``) or ``"mingap"`` (SUMO's own default: a bumper gap below the
+    follower's minGap of 2.5 m counts too). SUMO only; see :data:`COLLISION_CRITERIA`."""
+
+    @property
+    def idm_speed(self) -> float:
+        """The desired speed the simulator's IDM drives with, m/s (``idm_desired_speed`` or ``v_desired``)."""
+        return self.v_desired if self.idm_desired_speed is None else self.idm_desired_speed
 
     def __post_init__(self) -> None:
         _check_numbers(self)
@@ -165,6 +187,13 @@ class ScenarioConfig:
             _fail(self, "accelerations", self.accelerations, "must be a non-empty tuple of numbers (m/s^2)")
         if max(self.v0_highway[1], self.v0_ramp[1], self.v_desired) > self.v_max:
             _fail(self, "v_max", self.v_max, "must be >= every initial speed and v_desired")
+        if self.idm_desired_speed is not None:
+            _positive(self, "idm_desired_speed")
+            if self.idm_desired_speed > self.v_max:
+                _fail(self, "idm_desired_speed", self.idm_desired_speed,
+                      f"must be None (v_desired) or a speed in (0, v_max = {self.v_max}] m/s")
+        if self.collision_criterion not in COLLISION_CRITERIA:
+            _fail(self, "collision_criterion", self.collision_criterion, f"choose one of {list(COLLISION_CRITERIA)}")
         if self.ramp_length * math.cos(math.radians(self.ramp_angle)) >= self.merge_position:
             _fail(self, "ramp_length", self.ramp_length,
                   "must fit before the merge point (ramp_length * cos(ramp_angle) < merge_position)")
@@ -205,11 +234,18 @@ class RewardWeights:
     """c7: penalty per mg/s of each agent's fuel consumption."""
     comfort: float = 0.01
     """c8: penalty per m/s^2 of each agent's |acceleration|."""
+    waiting_reading: str = "per_step"
+    """How T_waiting(t) is read (the paper: "cumulative time"; see :mod:`pamerge.reward`): ``"per_step"``
+    (pamerge's default: vehicle-seconds below v_min during this step) or ``"cumulative"`` (the waiting
+    time accumulated in the episode so far, up to and including this step)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self)
         for f in dataclasses.fields(self):
-            _positive(self, f.name, allow_zero=True)
+            if f.name != "waiting_reading":
+                _positive(self, f.name, allow_zero=True)
+        if self.waiting_reading not in WAITING_READINGS:
+            _fail(self, "waiting_reading", self.waiting_reading, f"choose one of {list(WAITING_READINGS)}")
 
 
 @dataclass(frozen=True)

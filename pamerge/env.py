@@ -328,7 +328,8 @@ class MergeEnv(ParallelEnv):
                 hook(snap)
         self.history.push(snap)
         self.t += 1
-        terms = reward_terms(snap, self._driven, self.scenario, self.weights)
+        # metrics.waiting_time: the episode's waiting before this step (the "cumulative" waiting reading)
+        terms = reward_terms(snap, self._driven, self.scenario, self.weights, waited=self.metrics.waiting_time)
         self.metrics.add(snap, terms, total_reward(terms))
         self.alive = snap.present & ~self._finished
         self._seen |= snap.present | snap.arrived

@@ -5,7 +5,25 @@
 per-policy episode metrics and a summary (mean and 95% confidence half-width of reward, mean speed,
 fuel, collisions per episode, collision-free share, arrivals, waiting time). Several checkpoints
 with the same algorithm (training seeds) are pooled under one label. libsumo runs one simulation
-per process, so ``workers > 1`` evaluates in subprocesses.
+per process, so ``workers > 1`` evaluates in subprocesses. Each policy runs in the env
+:func:`pamerge.policies.make_env` builds for it (``idm-fast`` raises the IDM's desired speed).
+
+Collisions under both criteria, from one simulation (:func:`run_scored_episode`): ``collisions``
+follows ``ScenarioConfig.collision_criterion`` (it ends the episode); ``collisions_overlap`` and
+``collisions_mingap`` are the collisions of the first step with a collision under each criterion (0 if
+none). SUMO detects both in every step (:mod:`pamerge.sumo.simulator`), and detecting changes nothing
+in the trajectories, so:
+
+* under the default ``"overlap"`` criterion, ``collisions_mingap`` is **exactly** what an evaluation
+  with ``collision_criterion="mingap"`` reports as ``collisions``: every minGap violation comes no
+  later than the overlap it precedes, the two runs are the same up to the first one, and there the
+  mingap run ends. (For the random policy this holds episode by episode given its draws; a mingap
+  evaluation would draw less per episode, so its later episodes would be other, equally random ones.)
+* under ``"mingap"``, ``collisions_overlap`` counts only the overlaps up to the first minGap
+  violation, where the episode ends: a lower bound on what an ``"overlap"`` run reports, which would
+  drive on. Evaluate twice for the exact figure.
+
+The highway-env backends detect overlaps only: their rows carry no ``collisions_mingap``.
 """
 
 from __future__ import annotations
@@ -23,16 +41,19 @@ from tqdm.auto import tqdm
 
 from pamerge.checkpoint import atomic_write
 from pamerge.config import ACCELERATIONS, Preset
+from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv
-from pamerge.policies import Policy, make_policy
+from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
+from pamerge.sim import Snapshot
 from pamerge.seeds import EVAL_SEED_BASE, eval_seeds
 
-__all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "evaluate", "summarise",
-           "confidence_interval", "paired_difference", "eval_seeds", "write_json"]
+__all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "run_scored_episode", "evaluate",
+           "summarise", "confidence_interval", "paired_difference", "eval_seeds", "write_json"]
 
 SUMMARY_METRICS = ("reward", "mean_speed", "mean_speed_highway", "mean_speed_ramp", "fuel_g", "collisions",
-                   "collision_free", "arrivals", "waiting_time")
+                   "collisions_overlap", "collisions_mingap", "collision_free", "arrivals", "waiting_time")
+"""Summarised metrics; one missing from some episode row (``collisions_mingap`` on highway-env) is left out."""
 
 # Two-sided 95% Student-t quantiles for 1..30 degrees of freedom (then the normal 1.96).
 _T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -53,9 +74,40 @@ class PolicySpec:
         """The label results are grouped under (default: the name)."""
         return self.label or self.name
 
-    def build(self, seed: int = 0, n_actions: int = len(ACCELERATIONS)) -> Policy:
-        """The policy object."""
-        return make_policy(self.name, self.checkpoint, seed, n_actions)
+    def build(self, seed: int = 0, n_actions: int = len(ACCELERATIONS),
+              scenario: ScenarioConfig | None = None) -> Policy:
+        """The policy object (``scenario``: the one it is evaluated on, for ``idm-blind``)."""
+        return make_policy(self.name, self.checkpoint, seed, n_actions, scenario)
+
+
+class _FirstCollisions:
+    """A snapshot hook: the collisions of the first step with one, under each criterion (None: none yet)."""
+
+    def __init__(self) -> None:
+        self.first: dict[str, int | None] = {"overlap": None, "mingap": None}
+        self.measured = {"overlap": True, "mingap": True}
+
+    def __call__(self, snap: Snapshot) -> None:
+        for name, n in (("overlap", snap.n_overlap), ("mingap", snap.n_mingap)):
+            if n < 0:
+                self.measured[name] = False
+            elif n > 0 and self.first[name] is None:
+                self.first[name] = n
+
+
+def run_scored_episode(env: MergeEnv, policy: Policy, seed: int) -> dict[str, float]:
+    """:func:`pamerge.runner.run_episode`'s metrics plus ``collisions_overlap`` and ``collisions_mingap``
+    (see the module docstring; a criterion the backend does not measure is left out)."""
+    counter = _FirstCollisions()
+    env.snapshot_hooks.append(counter)
+    try:
+        row = run_episode(env, policy, seed)
+    finally:
+        env.snapshot_hooks.remove(counter)
+    for name, n in counter.first.items():
+        if counter.measured[name]:
+            row[f"collisions_{name}"] = n or 0
+    return row
 
 
 def confidence_interval(values: Sequence[float]) -> tuple[float, float]:
@@ -97,26 +149,26 @@ def _run_specs(args: tuple[list[PolicySpec], dict, str, list[int], bool]) -> dic
         torch.set_num_threads(1)  # one thread per worker process: no oversubscription of the cores
     preset = Preset.from_dict(preset_dict)
     out: dict[str, list[dict]] = {}
-    envs: dict[str, MergeEnv] = {}
+    env: MergeEnv | None = None
     try:
         total = len(specs) * len(seeds)
         with tqdm(total=total, disable=not progress, desc="evaluate") as bar:
             for spec in specs:
-                policy = spec.build(seed=0, n_actions=preset.scenario.n_actions)
-                if policy.controller not in envs:
-                    for e in envs.values():
-                        e.close()
-                    envs = {policy.controller: MergeEnv(preset.scenario, preset.reward, backend,
-                                                        controller=policy.controller)}
-                env = envs[policy.controller]
+                policy = spec.build(seed=0, n_actions=preset.scenario.n_actions, scenario=preset.scenario)
+                scenario = policy.scenario(preset.scenario)
+                if env is None or (env.controller, env.scenario) != (policy.controller, scenario):
+                    if env is not None:
+                        env.close()       # libsumo: one simulation per process
+                        env = None
+                    env = make_env(policy, preset.scenario, preset.reward, backend)
                 for s in seeds:
-                    row = run_episode(env, policy, s)
+                    row = run_scored_episode(env, policy, s)
                     row["source"] = spec.checkpoint or spec.name   # which checkpoint (training seed) it was
                     out.setdefault(spec.key, []).append(row)
                     bar.update()
     finally:
-        for e in envs.values():
-            e.close()
+        if env is not None:
+            env.close()
     return out
 
 
@@ -135,6 +187,8 @@ def summarise(episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, 
         sources = len({r.get("source") for r in rows})
         summary[key] = {}
         for m in SUMMARY_METRICS:
+            if any(m not in r for r in rows):
+                continue
             per_scenario = [float(np.mean([r[m] for r in group])) for group in by_seed.values()]
             mean, half = confidence_interval(per_scenario)
             summary[key][m] = {"mean": mean, "ci95": half, "n": len(per_scenario), "episodes": len(rows),
@@ -150,7 +204,7 @@ def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, back
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r} is invalid: must be an integer >= 1 (subprocesses)")
     for spec in specs:            # fail early, in this process, on a bad name or checkpoint
-        spec.build()
+        spec.build(scenario=preset.scenario)
     seeds = eval_seeds(episodes)
     jobs = [(list(specs), preset.to_dict(), backend, seeds[k::workers], progress and k == 0)
             for k in range(workers)]

@@ -141,18 +141,24 @@ def evaluation_comparison(result: Mapping, labels: Sequence[str] | None = None,
 
 def summary_table(result: Mapping, metrics: Sequence[str] = ("reward", "mean_speed", "mean_speed_highway",
                                                              "mean_speed_ramp", "fuel_g", "collisions",
+                                                             "collisions_overlap", "collisions_mingap",
                                                              "collision_free", "arrivals", "waiting_time"),
                   digits: int = 2) -> str:
     """A Markdown table of ``mean ± ci95`` per policy and metric (n = scenarios; learned policies are
     averaged over their checkpoints on each scenario first). ``checkpoints`` says how many files and
-    which kind (``policy.pt``: final, ``best.pt``: best validation check)."""
+    which kind (``policy.pt``: final, ``best.pt``: best validation check). A metric no policy has
+    (e.g. ``collisions_mingap`` on highway-env, or an older evaluation) is left out; one only some
+    policies have shows ``-``."""
+    from pamerge.policies import BASELINES
+
+    metrics = [m for m in metrics if any(m in s for s in result["summary"].values())]
     head = "| policy | n | checkpoints | " + " | ".join(metrics) + " |"
     lines = [head, "|" + " --- |" * (len(metrics) + 3)]
     for label, s in result["summary"].items():
-        cells = [f"{s[m]['mean']:.{digits}f} ± {s[m]['ci95']:.{digits}f}" for m in metrics]
+        cells = [f"{s[m]['mean']:.{digits}f} ± {s[m]['ci95']:.{digits}f}" if m in s else "-" for m in metrics]
         first = s[metrics[0]]
         ckpts = "-"
-        if label not in ("idm", "random"):
+        if label not in BASELINES:
             files = sorted({Path(str(r.get("source", ""))).name for r in result.get("episodes", {}).get(label, [])})
             ckpts = f"{first.get('sources', 1)} ({', '.join(files)})" if files else str(first.get("sources", 1))
         lines.append(f"| {label} | {first['n']} | {ckpts} | " + " | ".join(cells) + " |")

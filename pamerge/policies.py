@@ -1,29 +1,47 @@
-"""Policies that drive a :class:`~pamerge.env.MergeEnv`: learned (PA-QMIX, VQMIX), IDM and random.
+"""Policies that drive a :class:`~pamerge.env.MergeEnv`: learned (PA-QMIX, VQMIX), IDM baselines and random.
 
 A policy has a ``name``, the env ``controller`` it needs (``"rl"``: it sends actions; ``"idm"``: SUMO or
-highway-env drives) and ``act(state) -> (N,) action indices`` from the slot-indexed
+highway-env drives), ``act(state) -> (N,) action indices`` from the slot-indexed
 :class:`~pamerge.transition.Transition` it decides in (-1 = no command; ``None`` when the simulator
-drives). :func:`pamerge.runner.rollout` runs an episode with one. Learned policies act greedily
-(ε = 0) on each agent's own information state only: the mixer is not needed at execution (paper, IGM).
+drives) and ``scenario(cfg)``, the scenario its env must run (the same ``cfg`` except for ``idm-fast``);
+:func:`make_env` builds that env. :func:`pamerge.runner.rollout` runs an episode with one. Learned
+policies act greedily (ε = 0) on each agent's own information state only: the mixer is not needed at
+execution (paper, IGM).
+
+The three IDM baselines, named for what they model (all on the same scenarios as the learned policies):
+
+* ``idm`` -- SUMO's stock IDM drives every vehicle (desired speed ``v_desired``). SUMO's junction model
+  makes merge-road vehicles yield to the highway, so it cannot crash: a *safe* reference.
+* ``idm-fast`` -- the same stock IDM with desired speed ``v_max``, the agents' speed cap: the same safe
+  car-following, no longer slowed by a desired speed the agents do not have.
+* ``idm-blind`` -- an IDM that does not see the merge conflict (:class:`BlindIDMPolicy`): the most
+  plausible reading of the paper's IDM that "continues to have more frequent crashes".
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from pamerge.algorithms import ALGOS, get_algorithm
 from pamerge.checkpoint import load_checkpoint
-from pamerge.config import ACCELERATIONS, Preset, obs_dim_for
+from pamerge.config import ACCELERATIONS, Preset, RewardWeights, ScenarioConfig, obs_dim_for
+from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
+from pamerge.sim import IDM_PARAMS, DriverParams
 from pamerge.transition import Transition
 
-__all__ = ["Policy", "QMIXPolicy", "IDMPolicy", "RandomPolicy", "load_policy", "make_policy", "POLICY_NAMES"]
+__all__ = ["Policy", "QMIXPolicy", "IDMPolicy", "BlindIDMPolicy", "RandomPolicy", "load_policy", "make_policy",
+           "make_env", "idm_acceleration", "POLICY_NAMES", "BASELINES"]
 
-POLICY_NAMES = (*ALGOS, "idm", "random")
+BASELINES = ("idm", "idm-blind", "idm-fast", "random")
+"""The policies that need no checkpoint."""
+
+POLICY_NAMES = (*ALGOS, *BASELINES)
 
 
 class Policy(Protocol):
@@ -36,8 +54,18 @@ class Policy(Protocol):
         """``(N,)`` action indices for the agents of ``state`` (-1: none), or None (IDM drives)."""
         ...
 
+    def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
+        """The scenario this policy's env runs, given the evaluation's ``cfg``."""
+        ...
 
-class QMIXPolicy:
+
+class _SameScenario:
+    def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
+        """``cfg`` itself: this policy drives the evaluation's scenario unchanged."""
+        return cfg
+
+
+class QMIXPolicy(_SameScenario):
     """Greedy decentralised execution of a trained utility network."""
 
     controller = "rl"
@@ -57,17 +85,86 @@ class QMIXPolicy:
 
 
 class IDMPolicy:
-    """The baseline: the simulator's IDM drives every vehicle (``controller="idm"``)."""
+    """The stock baseline: the simulator's IDM drives every vehicle (``controller="idm"``).
 
-    name = "idm"
+    ``fast=False`` (``idm``): desired speed ``ScenarioConfig.idm_speed`` (default ``v_desired``);
+    ``fast=True`` (``idm-fast``): desired speed ``v_max``, the speed the agents may reach.
+    """
+
     controller = "idm"
+
+    def __init__(self, fast: bool = False) -> None:
+        self.fast = bool(fast)
+        self.name = "idm-fast" if self.fast else "idm"
 
     def act(self, state: Transition) -> None:
         """No actions: the simulator drives."""
         return None
 
+    def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
+        """``cfg``, for ``idm-fast`` with the IDM's desired speed raised to ``v_max``."""
+        return dataclasses.replace(cfg, idm_desired_speed=cfg.v_max) if self.fast else cfg
 
-class RandomPolicy:
+
+def idm_acceleration(v: np.ndarray, gap: np.ndarray, v_front: np.ndarray, v0: float,
+                     p: DriverParams = IDM_PARAMS) -> np.ndarray:
+    """The IDM acceleration (Treiber et al. 2000), m/s^2, elementwise over ``(K,)`` arrays.
+
+    ``a = accel [1 - (v/v0)^delta - (s*/gap)^2]``, ``s* = min_gap + max(0, v tau + v (v - v_front) /
+    (2 sqrt(accel decel)))``; ``gap`` is the bumper gap to the front vehicle (m; ``inf`` for none, which
+    leaves the free-road term), ``v0`` the desired speed (m/s). A gap at or below 0 gives ``-inf``.
+    """
+    free = 1.0 - (v / v0) ** p.delta
+    s_star = p.min_gap + np.maximum(0.0, v * p.tau + v * (v - v_front) / (2.0 * np.sqrt(p.accel * p.decel)))
+    with np.errstate(divide="ignore"):
+        inter = np.where(np.isinf(gap), 0.0, (s_star / np.maximum(gap, 0.0)) ** 2)
+    return p.accel * (free - inter)
+
+
+class BlindIDMPolicy(_SameScenario):
+    """``idm-blind``: an IDM that follows its front vehicle and does not see the merge conflict.
+
+    How it is built: every agent's acceleration is the IDM formula (:func:`idm_acceleration`, with
+    :data:`pamerge.sim.IDM_PARAMS`' accel, decel, tau, min_gap, delta and desired speed ``v_desired``,
+    the numbers of SUMO's ``idm`` vType) computed from its own speed and its **front vehicle only**:
+    the same ``front`` slot the learned agents see (``Transition.front``), the gap being the distance
+    between the two front bumpers in the frame (``Transition.frame``) minus the vehicle length. It is
+    sent through the agents' own interface (``controller="rl"``: SUMO's safe-speed checks and
+    right-of-way are off for it, as for the agents) as the nearest action of the discrete action set,
+    so it drives with exactly the agents' means and information, minus their opposite vehicle.
+
+    Why it is the most plausible reading of the paper's crashing IDM: the paper reports that "IDM
+    continues to have more frequent crashes", but SUMO's stock IDM (``idm``) cannot crash here, because
+    SUMO's junction model makes merge-road vehicles yield. IDM itself is a pure car-following model: it
+    knows the vehicle ahead and nothing about a stream merging in from the side. A merge-road IDM
+    vehicle that only follows its front vehicle drives into the junction whatever comes along lane 0,
+    and a lane-0 vehicle does not brake for a vehicle merging in front of it until it is its leader:
+    car-following alone cannot resolve the merge conflict, which is what the paper's attention over
+    the opposite vehicle is for. (The issue's probes at the paper preset: 13-20% of episodes crash.)
+    """
+
+    name = "idm-blind"
+    controller = "rl"
+
+    def __init__(self, cfg: ScenarioConfig | None = None, params: DriverParams = IDM_PARAMS) -> None:
+        self.cfg = cfg or ScenarioConfig()
+        self.params = params
+        self._acc = np.asarray(self.cfg.accelerations, dtype=float)                         # (A,) m/s^2
+
+    def act(self, state: Transition) -> np.ndarray:
+        """The action nearest to each agent's front-vehicle-only IDM acceleration (-1 for non-agents)."""
+        cfg, frame, front = self.cfg, state.frame, state.front                             # (N, 4), (N,)
+        has_front = front >= 0
+        f = np.where(has_front, front, 0)
+        gap = np.linalg.norm(frame[f, :2] - frame[:, :2], axis=1) - cfg.vehicle_length       # (N,) m, bumper gap
+        gap = np.where(has_front, gap, np.inf)
+        v = frame[:, 2]                                                                     # (N,) m/s
+        acc = idm_acceleration(v, gap, np.where(has_front, frame[f, 2], v), cfg.v_desired, self.params)
+        nearest = np.argmin(np.abs(acc[:, None] - self._acc[None, :]), axis=1)              # (N,)
+        return np.where(state.acting, nearest, -1)
+
+
+class RandomPolicy(_SameScenario):
     """Uniformly random accelerations, seeded."""
 
     name = "random"
@@ -99,13 +196,16 @@ def load_policy(path: Path | str) -> QMIXPolicy:
 
 
 def make_policy(name: str, checkpoint: Path | str | None = None, seed: int = 0,
-                n_actions: int = len(ACCELERATIONS)) -> Policy:
+                n_actions: int = len(ACCELERATIONS), scenario: ScenarioConfig | None = None) -> Policy:
     """Resolve a policy name from the command line (the one place names become objects);
-    ``seed`` and ``n_actions`` are the random policy's."""
+    ``seed`` and ``n_actions`` are the random policy's, ``scenario`` (default: ``ScenarioConfig()``)
+    the one ``idm-blind`` drives in (its action set, vehicle length and desired speed)."""
     if name not in POLICY_NAMES:
         raise ValueError(f"policy = {name!r} is invalid: choose one of {list(POLICY_NAMES)}")
-    if name == "idm":
-        return IDMPolicy()
+    if name in ("idm", "idm-fast"):
+        return IDMPolicy(fast=name == "idm-fast")
+    if name == "idm-blind":
+        return BlindIDMPolicy(scenario)
     if name == "random":
         return RandomPolicy(seed, n_actions)
     if checkpoint is None:
@@ -114,3 +214,10 @@ def make_policy(name: str, checkpoint: Path | str | None = None, seed: int = 0,
     if policy.name != name:
         raise ValueError(f"checkpoint {checkpoint} holds a {policy.name} policy, not {name}")
     return policy
+
+
+def make_env(policy: Policy, scenario: ScenarioConfig, reward: RewardWeights | None = None,
+             backend: str = "sumo", **kwargs: Any) -> MergeEnv:
+    """The :class:`~pamerge.env.MergeEnv` ``policy`` runs in: its controller, on ``policy.scenario(scenario)``
+    (``kwargs`` go to ``MergeEnv``)."""
+    return MergeEnv(policy.scenario(scenario), reward, backend, controller=policy.controller, **kwargs)

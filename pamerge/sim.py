@@ -116,7 +116,12 @@ class Snapshot:
     collided: np.ndarray
     """bool: the vehicle took part in a collision during this step."""
     n_collisions: int
-    """Number of collisions (colliding pairs) during this step."""
+    """Number of collisions (colliding pairs) during this step, under ``ScenarioConfig.collision_criterion``."""
+    n_overlap: int = -1
+    """Collisions during this step under the ``"overlap"`` criterion (bodies touch); -1: not measured."""
+    n_mingap: int = -1
+    """Collisions during this step under the ``"mingap"`` criterion (gap below minGap, or overlap); -1: not
+    measured (the highway-env backends detect overlaps only)."""
 
     @classmethod
     def empty(cls, n: int, time: float = 0.0) -> "Snapshot":

@@ -12,7 +12,16 @@ import numpy as np
 
 from pamerge.config import ScenarioConfig
 
-__all__ = ["RoadDrawing", "render_road", "episode_frames", "save_gif"]
+__all__ = ["RoadDrawing", "render_road", "episode_frames", "save_gif", "check_overlap_only"]
+
+
+def check_overlap_only(cfg: ScenarioConfig) -> None:
+    """Both highway-env ports detect physical overlaps only (highway-env's rectangle test): refuse another
+    ``collision_criterion`` with a clear error instead of silently counting overlaps."""
+    if cfg.collision_criterion != "overlap":
+        raise ValueError(f"ScenarioConfig.collision_criterion = {cfg.collision_criterion!r} is not available with "
+                         f"the highway-env backends ('highway', 'highway-native'), which detect physical overlaps "
+                         f"only: use collision_criterion='overlap', or backend='sumo' for 'mingap'")
 
 
 class RoadDrawing:

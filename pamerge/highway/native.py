@@ -36,7 +36,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pamerge.config import ScenarioConfig
-from pamerge.highway.drawing import RoadDrawing
+from pamerge.highway.drawing import RoadDrawing, check_overlap_only
 from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.scenario import VehicleSpec
 from pamerge.sim import RouteTable, Snapshot
@@ -59,6 +59,7 @@ class NativeHighwaySimulator(RoadDrawing):
     def __init__(self, cfg: ScenarioConfig, substeps: int = SUBSTEPS) -> None:
         if not isinstance(substeps, int) or isinstance(substeps, bool) or substeps < 1:
             raise ValueError(f"substeps = {substeps!r} is invalid: must be an integer >= 1")
+        check_overlap_only(cfg)
         self.cfg = cfg
         self.substeps = substeps
         self.specs: list[VehicleSpec] = []
@@ -127,7 +128,7 @@ class NativeHighwaySimulator(RoadDrawing):
         snap.a[:] = np.where(p, (self._speeds() - v_before) / cfg.step_length, 0.0)
         # -- collisions: the pairs highway-env marked crashed in this decision step ------------------------
         pairs = {pair for pair in road.collision_pairs if min(pair) >= 0}
-        snap.n_collisions = len(pairs)
+        snap.n_collisions = snap.n_overlap = len(pairs)        # highway-env detects overlaps only
         for a, b in pairs:
             snap.collided[a] = snap.collided[b] = True
         snap.collided |= self._crashed() & ~crashed_before
@@ -177,7 +178,7 @@ class NativeHighwaySimulator(RoadDrawing):
                                  max_speed=cfg.v_max)
             else:
                 veh = road.spawn(nr.NativeIDMVehicle, key, spec.length, cfg.vehicle_width, spec.speed, i,
-                                 target_speed=cfg.v_desired)
+                                 target_speed=cfg.idm_speed)
             road.road.vehicles.append(veh)
             self._veh[i] = veh
             self._present[i] = True

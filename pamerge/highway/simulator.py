@@ -39,7 +39,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from pamerge.config import ScenarioConfig
-from pamerge.highway.drawing import RoadDrawing
+from pamerge.highway.drawing import RoadDrawing, check_overlap_only
 from pamerge.highway.fuel import fuel_mg_per_s
 from pamerge.highway.traffic_rules import (AGENT, IDM, NONE, POSITION_EPS, MergeRules, insertion_ok, leaders,
                                            merge_permission)
@@ -53,6 +53,7 @@ class HighwaySimulator(RoadDrawing):
     """The merge scenario in highway-env (see the module docstring). ``highway_env`` is imported on first use."""
 
     def __init__(self, cfg: ScenarioConfig) -> None:
+        check_overlap_only(cfg)
         self.cfg = cfg
         self.rules = MergeRules.for_config(cfg)
         self.specs: list[VehicleSpec] = []
@@ -120,7 +121,7 @@ class HighwaySimulator(RoadDrawing):
             if accelerations:
                 raise ValueError("controlled=False: IDM drives every vehicle, pass an empty mapping")
             acc = self._idm_accelerations()
-            v_cap = cfg.v_desired            # the IDM vType's maxSpeed
+            v_cap = cfg.idm_speed            # the IDM vType's maxSpeed
         # -- move (ballistic, like SUMO) -------------------------------------------------------------
         v_next = np.where(p, np.clip(self._v + acc * dt, 0.0, v_cap), 0.0)
         self._u = np.where(p, self._u + (self._v + v_next) / 2 * dt, 0.0)
@@ -139,7 +140,7 @@ class HighwaySimulator(RoadDrawing):
         self._priority &= p
         self._sync(np.flatnonzero(p))
         # -- collisions (highway-env's rectangle test) -------------------------------------------------
-        snap.n_collisions = self._collisions(snap.collided)
+        snap.n_collisions = snap.n_overlap = self._collisions(snap.collided)   # overlaps only
         # -- departures ---------------------------------------------------------------------------------
         self._insert()
         self._last = self._read(snap)
@@ -206,7 +207,7 @@ class HighwaySimulator(RoadDrawing):
                 veh = hw.PathVehicle(road.road, pos, heading, spec.speed, spec.length, cfg.vehicle_width)
             else:
                 veh = hw.PathIDMVehicle(road.road, pos, heading, spec.speed, spec.length, cfg.vehicle_width,
-                                        target_speed=cfg.v_desired)
+                                        target_speed=cfg.idm_speed)
             road.road.vehicles.append(veh)
             self._veh[i] = veh
             self._u[i], self._v[i], self._a[i] = 0.0, spec.speed, 0.0

@@ -65,7 +65,7 @@ class MergeRules:
     """Required time between the merging vehicle clearing the merge point and the next lane-0 arrival, s
     (SUMO's ``jmTimegapMinor``)."""
     v_desired: float = 15.0
-    """Speed used to cap the arrival-time estimates, m/s."""
+    """Speed used to cap the arrival-time estimates, m/s (the IDM vehicles' desired speed, ``ScenarioConfig.idm_speed``)."""
 
     @property
     def zone_s(self) -> float:
@@ -82,7 +82,7 @@ class MergeRules:
         """
         th = math.radians(cfg.ramp_angle)
         conflict = cfg.vehicle_width / 2 * (1 + math.cos(th)) / math.sin(th)
-        return cls(merge_s=cfg.merge_position, stop_s=cfg.merge_position - conflict - 1.0, v_desired=cfg.v_desired)
+        return cls(merge_s=cfg.merge_position, stop_s=cfg.merge_position - conflict - 1.0, v_desired=cfg.idm_speed)
 
 
 def leaders(s: np.ndarray, length: np.ndarray, present: np.ndarray, lane: np.ndarray, ramp: np.ndarray,
