@@ -44,8 +44,9 @@ ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 
 BACKENDS: tuple[str, ...] = ("sumo", "highway", "highway-native")
 
 #: What counts as a collision (``ScenarioConfig.collision_criterion``): "overlap", the vehicles' bodies
-#: touch (SUMO ``--collision.mingap-factor 0``); "mingap", SUMO's default: a gap below the follower's
-#: minGap (2.5 m) counts too (factor 1; junction collisions are shape overlaps under both).
+#: touch (SUMO ``--collision.mingap-factor 0``); "mingap", SUMO's default (factor -1): a gap below a
+#: fraction of the follower's minGap (2.5 m) counts too, 1 x for the agents' vType, 0.5 x for SUMO's
+#: IDM; crossing vehicles inside the junction collide when their shapes overlap, under both.
 COLLISION_CRITERIA: tuple[str, ...] = ("overlap", "mingap")
 
 #: Readings of the paper's waiting term (``RewardWeights.waiting_reading``), see :mod:`pamerge.reward`.
@@ -155,7 +156,8 @@ class ScenarioConfig:
     collision_criterion: str = "overlap"
     """What counts as a collision and ends the episode: ``"overlap"`` (bodies touch: pamerge's default,
     SUMO ``--collision.mingap-factor 0``) or ``"mingap"`` (SUMO's own default: a bumper gap below the
-    follower's minGap of 2.5 m counts too). SUMO only; see :data:`COLLISION_CRITERIA`."""
+    follower's minGap of 2.5 m counts too; 1.25 m for SUMO's IDM vehicles). SUMO only; see
+    :data:`COLLISION_CRITERIA`."""
 
     @property
     def idm_speed(self) -> float:

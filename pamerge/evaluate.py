@@ -40,13 +40,12 @@ import torch
 from tqdm.auto import tqdm
 
 from pamerge.checkpoint import atomic_write
-from pamerge.config import ACCELERATIONS, Preset
-from pamerge.config import ScenarioConfig
+from pamerge.config import ACCELERATIONS, Preset, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
-from pamerge.sim import Snapshot
 from pamerge.seeds import EVAL_SEED_BASE, eval_seeds
+from pamerge.sim import Snapshot
 
 __all__ = ["PolicySpec", "EVAL_SEED_BASE", "SUMMARY_METRICS", "run_episode", "run_scored_episode", "evaluate",
            "summarise", "confidence_interval", "paired_difference", "eval_seeds", "write_json"]

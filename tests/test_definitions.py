@@ -56,7 +56,7 @@ def test_sumo_detects_the_stricter_criterion_by_default():
     cfg = ScenarioConfig()
     sim = SumoSimulator(cfg)
     cmd = sumo_command("sumo", sim.net, sim._additional, cfg, 0)
-    assert cmd[cmd.index("--collision.mingap-factor") + 1] == "1" and "warn" in cmd
+    assert cmd[cmd.index("--collision.mingap-factor") + 1] == "-1" and "warn" in cmd    # SUMO's default
     sim.close()
 
 
@@ -78,7 +78,7 @@ def test_both_criteria_from_one_simulation_equal_separate_runs(name):
     mingap = dataclasses.replace(SMALL.scenario, collision_criterion="mingap")
     both = _rows(SMALL.scenario, name, False, seeds)
     alone = _rows(SMALL.scenario, name, True, seeds)           # SUMO with --collision.mingap-factor 0
-    strict = _rows(mingap, name, True, seeds)                  # SUMO with factor 1, ending on minGap
+    strict = _rows(mingap, name, True, seeds)                  # SUMO's default factor -1, ending on minGap
     assert sum(r["collisions"] > 0 for r in both) >= 1
     for b, a, s in zip(both, alone, strict):
         assert {k: v for k, v in b.items() if not k.startswith("collisions_")} == \

@@ -6,15 +6,18 @@ libsumo embeds SUMO in this process and allows one simulation per process: start
 takes it over, and the first then raises a clear error if used.
 
 Collisions under both criteria from one simulation (``ScenarioConfig.collision_criterion``): SUMO runs
-with the stricter ``mingap`` criterion (``--collision.mingap-factor 1``: a bumper gap below the
-follower's minGap counts; SUMO's default, -1, reads the vType's ``collisionMinGapFactor``, which is 1
-for both pamerge vTypes) and ``--collision.action warn``, which reports a collision and changes nothing
-in the trajectories. Every reported collision is then classified: between a vehicle and its leader
+with the stricter ``mingap`` criterion, SUMO's default ``--collision.mingap-factor -1``: a bumper gap
+below ``collisionMinGapFactor`` x the follower's minGap (2.5 m) counts, the factor being its car-following
+model's default, 1 for the agents' vType (Krauss) and 0.5 for SUMO's IDM ("IDM does not drive very
+precise and may violate minGap on occasion", ``MSCFModel_IDM``) -- and ``--collision.action warn``,
+which reports a collision and changes nothing in the trajectories. Every reported collision is then classified: between a vehicle and its leader
 (on a lane or inside the junction) it is an overlap when the bumper gap SUMO itself measures
 (``vehicle.getLeader``, plus the collider's minGap) is below -``NUMERICAL_EPS``, SUMO's own test with
-factor 0; between vehicles on crossing junction lanes it is SUMO's shape-overlap test in both criteria. ``Snapshot.n_overlap`` and ``n_mingap`` count both; ``n_collisions`` and ``collided`` follow
-the configured criterion, so the episode ends where a run with that criterion alone would end.
-``single_criterion=True`` runs SUMO with the configured criterion only (factor 0 or 1), to check it.
+factor 0; between vehicles on crossing junction lanes it is SUMO's shape-overlap test in both
+criteria. ``Snapshot.n_overlap`` and ``n_mingap`` count both; ``n_collisions`` and ``collided`` follow
+the configured criterion, so the episode ends where a run with that criterion alone would end (checked
+episode by episode against single-criterion runs in ``tests/test_definitions.py``).
+``single_criterion=True`` runs SUMO with the configured criterion only (factor 0 or -1), to check it.
 """
 
 from __future__ import annotations
@@ -72,17 +75,17 @@ NUMERICAL_EPS = 0.001
 
 
 def sumo_command(binary: str, net: NetInfo, additional: Path, cfg: ScenarioConfig, seed: int,
-                 mingap_factor: float = 1.0) -> list[str]:
+                 mingap_factor: float = -1.0) -> list[str]:
     """The one SUMO command line pamerge runs (libsumo, TraCI and sumo-gui alike). ``mingap_factor``:
-    SUMO's ``--collision.mingap-factor`` (1: detect the ``mingap`` criterion, which includes overlaps,
-    then classify; 0: physical overlaps only)."""
+    SUMO's ``--collision.mingap-factor`` (-1, SUMO's default: detect the ``mingap`` criterion, which
+    includes overlaps, then classify; 0: physical overlaps only)."""
     return [binary, "-n", str(net.net_file), "-a", str(additional),
             "--seed", str(int(seed)),
             "--step-length", f"{cfg.step_length}",
             "--step-method.ballistic", "true",      # accelerations act over the whole step
             "--collision.check-junctions", "true",  # crashes inside the merge junction count
             "--collision.action", "warn",            # keep colliders visible; MergeEnv ends the episode
-            "--collision.mingap-factor", f"{mingap_factor:g}",   # 1: short gaps too, classified in _read
+            "--collision.mingap-factor", f"{mingap_factor:g}",   # -1: short gaps too, classified in _read
             "--time-to-teleport", "-1",
             "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"]
 
@@ -123,7 +126,7 @@ class SumoSimulator:
             self._write_additional()
         sumo_home()
         binary = sumo_binary("sumo-gui" if self.gui else "sumo")
-        factor = 1.0 if not self.single_criterion or self.cfg.collision_criterion == "mingap" else 0.0
+        factor = -1.0 if not self.single_criterion or self.cfg.collision_criterion == "mingap" else 0.0
         cmd = sumo_command(binary, self.net, self._additional, self.cfg, seed, mingap_factor=factor)
         if self.connection == "libsumo":
             import libsumo
