@@ -1,4 +1,4 @@
-"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
+"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``bench``.
 
 Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
 one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
@@ -73,6 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agent the viewer layout shows first, e.g. veh03 (default: a ramp agent with neighbours)")
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
+
+    w = sub.add_parser("sweep", parents=[debug], help="train (algo, seed) runs as Ray tasks, evaluate, summarise over seeds")
+    w.add_argument("--algo", default="pa-qmix,vqmix", help="comma-separated algorithms (default pa-qmix,vqmix)")
+    w.add_argument("--seeds", default="0-9", help="training seeds: 0-9 (range, ends included), 0,2,5 or 0-3,7")
+    w.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    w.add_argument("--backend", choices=BACKENDS, default="sumo")
+    w.add_argument("--out", type=Path, required=True, help="sweep folder: <algo>/seed<k>/ runs, evaluation, summary")
+    w.add_argument("--address", default=None, help="an existing Ray cluster (default: start a local Ray)")
+    w.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    w.add_argument("--episodes", type=int, default=None, help="training episodes per run (default: the preset's)")
+    w.add_argument("--eval-episodes", type=int, default=100, help="held-out scenarios per run and baseline (0: skip)")
+    w.add_argument("--baselines", default="idm,random", help="comma-separated baselines to evaluate beside the runs")
+    w.add_argument("--checkpoint-kind", choices=("final", "best"), default="final",
+                   help="evaluate each run's policy.pt (final, default) or best.pt (best validation check)")
 
     d = sub.add_parser("demo", parents=[debug], help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
@@ -164,6 +178,21 @@ def _record(a: argparse.Namespace) -> None:
         env.close()
 
 
+def _sweep(a: argparse.Namespace) -> None:
+    from pamerge.sweep import parse_seeds, summary_markdown, sweep
+
+    if a.num_cpus is not None and a.num_cpus < 1:
+        raise ValueError(f"--num-cpus = {a.num_cpus} is invalid: must be >= 1")
+    if a.address and a.num_cpus is not None:
+        raise ValueError("--num-cpus sizes a local Ray; it cannot be combined with --address (the cluster has its own)")
+    result = sweep(get_preset(a.preset), a.algo.split(","), parse_seeds(a.seeds), a.out, address=a.address,
+                   num_cpus=a.num_cpus, backend=a.backend, episodes=a.episodes, eval_episodes=a.eval_episodes,
+                   baselines=[b for b in a.baselines.split(",") if b], checkpoint=a.checkpoint_kind)
+    if result["summary"] is not None:
+        print(summary_markdown(result["summary"]))
+        print(f"[sweep] written to {a.out}: evaluation.json, summary.json, summary.md, seeds.png")
+
+
 def _demo(a: argparse.Namespace) -> None:
     from pamerge.evaluate import PolicySpec, evaluate, write_json
     from pamerge.plots import evaluation_comparison, summary_table, training_curves
@@ -219,7 +248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pamerge.train import TrainingDiverged
 
     a = build_parser().parse_args(argv)
-    handlers = {"train": _train, "evaluate": _evaluate, "record": _record, "demo": _demo, "bench": _bench}
+    handlers = {"train": _train, "evaluate": _evaluate, "record": _record, "sweep": _sweep, "demo": _demo,
+                "bench": _bench}
     try:
         handlers[a.command](a)
     except TrainingDiverged as err:

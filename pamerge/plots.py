@@ -26,9 +26,10 @@ if TYPE_CHECKING:
     from pamerge.env import MergeEnv
 
 __all__ = ["read_metrics", "read_validation", "seed_band", "smooth", "training_curves", "evaluation_comparison",
-           "summary_table", "save", "lane_polygon", "draw_road"]
+           "seed_strip", "summary_table", "save", "lane_polygon", "draw_road"]
 
-COLORS = {"pa-qmix": "#1f77b4", "vqmix": "#ff7f0e", "idm": "#2ca02c", "random": "#7f7f7f"}
+COLORS = {"pa-qmix": "#1f77b4", "vqmix": "#ff7f0e", "idm": "#2ca02c", "idm-blind": "#d62728", "idm-fast": "#9467bd",
+          "random": "#7f7f7f"}
 TRAIN_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
                 ("collisions", "collisions per episode"), ("fuel_g", "fuel per episode (g)"))
 EVAL_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
@@ -136,6 +137,50 @@ def evaluation_comparison(result: Mapping, labels: Sequence[str] | None = None,
     first = result["summary"][labels[0]]["reward"]
     fig.suptitle(f"held-out evaluation on {first['n']} scenarios (dots: episodes of every checkpoint; bars: mean, "
                  f"whiskers: 95% CI over scenarios)", fontsize=10)
+    return _finish(fig, out)
+
+
+SEED_PANELS = (("collisions", "collisions per episode"), ("mean_speed", "mean velocity (m/s)"))
+
+
+def seed_strip(result: Mapping, summary: Mapping | None = None, panels: Sequence[tuple[str, str]] = SEED_PANELS,
+               labels: Sequence[str] | None = None, out: Path | str | None = None) -> plt.Figure:
+    """Per-seed strip plot: one dot per training seed (its mean over the held-out scenarios), the mean over
+    seeds as a bar with its 95% t-interval; a single-run policy (a baseline) as a diamond with a band
+    over the bar's width: its 95% interval over scenarios (hierarchical bootstrap of one seed).
+
+    ``summary`` is :func:`pamerge.stats.seed_summary` of ``result`` (computed when None).
+    """
+    from pamerge.stats import seed_summary
+
+    summary = summary or seed_summary(result, metrics=[k for k, _ in panels])
+    stats = summary["labels"]
+    labels = [lb for lb in (labels or result["episodes"]) if lb in stats]
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(4.0, 1.0 + 0.9 * len(labels)) * len(panels) / 1.4, 3.6),
+                             constrained_layout=True, squeeze=False)
+    for ax, (key, title) in zip(axes[0], panels):
+        for k, label in enumerate(labels):
+            s = stats[label][key]
+            color = COLORS.get(label, f"C{k}")
+            dots = np.array(list(s["per_seed"].values()))                  # (S,) seed means
+            if dots.size > 1:
+                ax.bar(k, s["mean"], color=color, alpha=0.35, width=0.7)
+                ax.errorbar(k, s["mean"], yerr=s["ci95"], fmt="_", color="black", capsize=5, ms=14, zorder=3)
+                jitter = np.linspace(-0.18, 0.18, dots.size)
+                ax.scatter(k + jitter, dots, s=22, color=color, edgecolor="black", linewidth=0.5, zorder=4)
+            else:
+                ax.fill_between([k - 0.35, k + 0.35], s["boot_low"], s["boot_high"], color=color, alpha=0.3, lw=0)
+                ax.scatter([k], dots, s=40, marker="D", color=color, edgecolor="black", linewidth=0.5, zorder=4)
+        ax.set_xticks(range(len(labels)), [f"{lb}\n({stats[lb]['seeds']} seed{'s' * (stats[lb]['seeds'] > 1)})"
+                                           if stats[lb]["seeds"] > 1 else f"{lb}\n(1 run)" for lb in labels],
+                      fontsize=8)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlim(-0.6, len(labels) - 0.4)
+        ax.grid(axis="y", alpha=0.3)
+    n_sc = max(stats[lb]["scenarios"] for lb in labels)
+    fig.suptitle(f"held-out evaluation, {n_sc} scenarios per seed: dots = training seeds (scenario means), bar and "
+                 f"whisker = mean and 95% CI over seeds;\ndiamond and band = a single-run baseline and its 95% CI "
+                 f"over scenarios", fontsize=9)
     return _finish(fig, out)
 
 

@@ -1,0 +1,353 @@
+"""Seed sweeps on Ray: ``pamerge sweep --algo pa-qmix,vqmix --seeds 0-9 --preset small --out DIR``.
+
+Each (algorithm, training seed) is one Ray task (``num_cpus=1``) that calls :func:`pamerge.train.train`
+into ``DIR/<algo>/seed<k>/``, on a local Ray started here (``ray.init(num_cpus=...)``) or on an existing
+cluster (``address``; every node needs pamerge installed and ``DIR`` on a shared file system). A task
+runs in a fresh worker process (``max_calls=1``): libsumo holds one simulation per process, and a fresh
+process makes the run the same as ``pamerge train`` of the same (preset, algo, seed) started by hand.
+
+Runs are resumable: a folder whose ``policy.pt`` exists (with the same configuration and episode count)
+is skipped, one with only a ``checkpoint.pt`` (a killed task) is resumed with ``train(resume=True)``, and
+a folder written with another configuration is an error, not silently overwritten. Then every run is
+evaluated on the same held-out scenarios (one Ray task per checkpoint or baseline, through
+:func:`pamerge.evaluate.evaluate`) into ``DIR/evaluation.json``, summarised over seeds
+(:func:`pamerge.stats.seed_summary`) into ``DIR/summary.json`` and ``DIR/summary.md``, and drawn as the
+per-seed strip plot ``DIR/seeds.png``.
+
+Ray is an optional dependency: ``pip install 'pamerge[sweep]'``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from pamerge.algorithms import ALGOS, get_algorithm
+from pamerge.checkpoint import CheckpointError, check_writable_dir, load_checkpoint
+from pamerge.config import Preset
+from pamerge.seeds import check_seed
+
+__all__ = ["RunSpec", "CHECKPOINT_KINDS", "parse_seeds", "parse_names", "run_config", "run_state", "import_ray",
+           "sweep", "summary_markdown"]
+
+CHECKPOINT_KINDS = {"final": "policy.pt", "best": "best.pt"}
+"""Which file of a run the evaluation uses: ``final`` (default, as the shipped evaluation) or ``best``."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run of a sweep: ``algo`` with training seed ``seed`` in ``folder``."""
+
+    algo: str
+    seed: int
+    folder: Path
+
+    @property
+    def name(self) -> str:
+        """``algo/seed<k>``, as in progress lines and error messages."""
+        return f"{self.algo}/seed{self.seed}"
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-9"`` (inclusive range), ``"0,2,5"`` or a mix (``"0-3,7"``) -> sorted unique seeds; ``ValueError``
+    naming the bad part otherwise."""
+    seeds: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            if "-" in part[1:]:
+                lo_s, hi_s = part.split("-", 1)
+                lo, hi = int(lo_s), int(hi_s)
+                if hi < lo:
+                    raise ValueError
+                seeds.update(range(lo, hi + 1))
+            else:
+                seeds.add(int(part))
+        except ValueError:
+            raise ValueError(f"--seeds = {text!r} is invalid at {part!r}: give seeds like 0-9 (a range, ends "
+                             f"included), 0,2,5 or 0-3,7") from None
+    for s in seeds:
+        check_seed(s, "--seeds value")
+    return sorted(seeds)
+
+
+def parse_names(text: str | Sequence[str], allowed: Sequence[str], what: str) -> list[str]:
+    """Comma-separated names (or a list) -> the list, each checked against ``allowed``."""
+    names = [n.strip() for n in (text.split(",") if isinstance(text, str) else text) if n.strip()]
+    bad = [n for n in names if n not in allowed]
+    if bad:
+        raise ValueError(f"{what} = {bad[0]!r} is invalid: choose from {list(allowed)}")
+    return names
+
+
+def run_config(preset: Preset, algo: str, seed: int, backend: str) -> dict[str, Any]:
+    """The ``config.json`` that :func:`pamerge.train.train` writes for this run (JSON-normalised)."""
+    return json.loads(json.dumps({"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}))
+
+
+def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
+    """``"done"`` (policy.pt of ``episodes`` episodes), ``"resume"`` (a checkpoint.pt), or ``"new"``.
+
+    A folder written with another configuration or episode count raises ``ValueError`` saying what differs.
+    """
+    cfg_path = run.folder / "config.json"
+    if not cfg_path.exists():
+        if (run.folder / "checkpoint.pt").exists() or (run.folder / "policy.pt").exists():
+            raise ValueError(f"{run.folder} holds a run without config.json; move it away or choose another --out")
+        return "new"
+    try:
+        found = json.loads(cfg_path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{cfg_path} cannot be read ({err}); move the folder away or choose another --out") from None
+    if found != config:
+        keys = sorted(k for k in set(found) | set(config) if found.get(k) != config.get(k))
+        raise ValueError(f"{run.folder} was trained with another configuration (differs in {', '.join(keys)}); "
+                         f"use the same --preset/--backend as before, or another --out")
+    policy = run.folder / "policy.pt"
+    if policy.exists():
+        done = int(load_checkpoint(policy).get("episodes", -1))
+        if done != episodes:
+            raise ValueError(f"{run.folder} holds a finished run of {done} episodes, the sweep asks for {episodes}; "
+                             f"use the same --episodes as before, or another --out")
+        return "done"
+    if (run.folder / "checkpoint.pt").exists():
+        done = int(load_checkpoint(run.folder / "checkpoint.pt")["episode"])
+        if done > episodes:
+            raise ValueError(f"{run.folder} has already trained {done} episodes, the sweep asks for {episodes}")
+        return "resume"
+    return "new"
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or a ``RuntimeError`` saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("pamerge sweep needs Ray, which is not installed: pip install 'pamerge[sweep]'") from None
+    return ray
+
+
+# -- what runs on a Ray worker ---------------------------------------------------------------------------
+
+def _train_task(preset_dict: dict, algo: str, seed: int, folder: str, backend: str, episodes: int,
+                resume: bool) -> dict[str, Any]:
+    """Train one run in this (fresh) worker process; returns timing and the thread settings it ran with."""
+    import torch
+
+    from pamerge.train import train
+
+    t0 = time.perf_counter()
+    train(Preset.from_dict(preset_dict), algo, seed, folder, backend=backend, resume=resume, episodes=episodes,
+          progress=False)
+    env = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "ATEN_CPU_CAPABILITY")}
+    return {"seconds": time.perf_counter() - t0, "pid": os.getpid(), "env": env,
+            "torch_threads_after": torch.get_num_threads()}
+
+
+def _evaluate_task(spec: Any, preset_dict: dict, episodes: int, backend: str) -> dict[str, list[dict]]:
+    """Evaluate one policy spec on the held-out scenarios; returns its episode rows by label."""
+    import torch
+
+    from pamerge.evaluate import evaluate
+
+    torch.set_num_threads(1)        # as training: one thread, the same numbers on every worker
+    return evaluate([spec], Preset.from_dict(preset_dict), episodes, backend=backend, progress=False)["episodes"]
+
+
+def _drain(ray: Any, pending: dict[Any, str], what: str, progress: bool, report: Callable[[str], None],
+           show: Callable[[str], str] = str) -> tuple[dict[str, Any], dict[str, BaseException]]:
+    """Wait for every task in ``pending`` ({ref: name}); a line per finished task, results and failures by name."""
+    done: dict[str, Any] = {}
+    failed: dict[str, BaseException] = {}
+    total, t0 = len(pending), time.perf_counter()
+    refs = list(pending)
+    while refs:
+        ready, refs = ray.wait(refs, num_returns=1)
+        name = pending[ready[0]]
+        try:
+            done[name] = ray.get(ready[0])
+            status = "ok"
+        except Exception as err:   # noqa: BLE001 - a task's error (RayTaskError wraps the original)
+            failed[name] = getattr(err, "cause", None) or err
+            status = f"FAILED ({type(failed[name]).__name__}: {str(failed[name]).splitlines()[0][:160]})"
+        if progress:
+            report(f"[sweep] {what} {len(done) + len(failed)}/{total} done ({time.perf_counter() - t0:.0f} s): "
+                   f"{show(name)} {status}")
+    return done, failed
+
+
+def sweep(preset: Preset, algos: Sequence[str], seeds: Sequence[int], out: Path | str, *,
+          address: str | None = None, num_cpus: int | None = None, backend: str = "sumo",
+          episodes: int | None = None, eval_episodes: int = 100, baselines: Sequence[str] = ("idm", "random"),
+          checkpoint: str = "final", progress: bool = True, report: Callable[[str], None] = print) -> dict[str, Any]:
+    """Train every (algo, seed) as a Ray task, evaluate all runs and baselines, summarise over seeds.
+
+    Args:
+        preset: the configuration every run trains with.
+        algos, seeds: the grid; runs go to ``out/<algo>/seed<k>/``.
+        address: an existing Ray cluster (``ray.init(address=...)``); None starts a local Ray with
+            ``num_cpus`` CPUs (default: all). A Ray already initialised in this process is used as it is.
+        episodes: training episodes per run (default the preset's).
+        eval_episodes: held-out scenarios (seeds >= 10⁹) every run and baseline is evaluated on; 0 skips
+            the evaluation and summary.
+        baselines: policies without training added to the evaluation (``idm``, ``random``, ...).
+        checkpoint: ``final`` (``policy.pt``, default) or ``best`` (``best.pt``, best validation check).
+        progress: print a line per finished task (``report``).
+
+    Returns ``{"runs": {name: status}, "train": {name: task info}, "evaluation": result or None,
+    "summary": seed summary or None}``; writes ``evaluation.json``, ``summary.json``, ``summary.md`` and
+    ``seeds.png`` in ``out``. A failed training task raises ``RuntimeError`` naming every failed run,
+    after the others have finished.
+    """
+    from pamerge.evaluate import PolicySpec, write_json
+    from pamerge.policies import POLICY_NAMES
+
+    algos = parse_names(algos, ALGOS, "--algo")
+    for a in algos:
+        get_algorithm(a)
+    if not algos:
+        raise ValueError(f"--algo is empty: choose from {list(ALGOS)}")
+    seeds = [check_seed(s, "--seeds value") for s in seeds]
+    if not seeds:
+        raise ValueError("--seeds is empty: give seeds like 0-9 or 0,2,5")
+    baselines = parse_names(baselines, [p for p in POLICY_NAMES if p not in ALGOS], "--baselines")
+    if checkpoint not in CHECKPOINT_KINDS:
+        raise ValueError(f"--checkpoint-kind = {checkpoint!r} is invalid: choose from {list(CHECKPOINT_KINDS)}")
+    if isinstance(eval_episodes, bool) or not isinstance(eval_episodes, int) or eval_episodes < 0:
+        raise ValueError(f"--eval-episodes = {eval_episodes!r} is invalid: must be an integer >= 0")
+    total = episodes if episodes is not None else preset.train.episodes
+    if total < 1:
+        raise ValueError(f"--episodes = {total} is invalid: must be >= 1")
+    out = check_writable_dir(Path(out).resolve(), "--out")   # absolute: workers may run in another folder
+    runs = [RunSpec(a, s, out / a / f"seed{s}") for a in algos for s in seeds]
+    states = {r.name: run_state(r, run_config(preset, r.algo, r.seed, backend), total) for r in runs}  # fail early
+
+    ray = import_ray()
+    if eval_episodes == 0 and all(v == "done" for v in states.values()):
+        if progress:
+            report(f"[sweep] all {len(runs)} runs in {out} are finished; nothing to train or evaluate")
+        return {"runs": states, "train": {}, "evaluation": None, "summary": None}
+    started_here = not ray.is_initialized()
+    if started_here:
+        t0 = time.perf_counter()
+        if address:
+            ray.init(address=address, log_to_driver=True)
+        else:
+            ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
+                     object_store_memory=128 * 2**20)   # the tasks pass paths and small dicts, not arrays
+        if progress:
+            report(f"[sweep] Ray {'at ' + address if address else 'started locally'} in "
+                   f"{time.perf_counter() - t0:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} CPUs")
+    try:
+        train_remote = ray.remote(num_cpus=1, max_calls=1)(_train_task)
+        todo = {train_remote.remote(preset.to_dict(), r.algo, r.seed, str(r.folder), backend, total,
+                                    states[r.name] == "resume"): r.name for r in runs if states[r.name] != "done"}
+        if progress:
+            counts = {k: sum(v == k for v in states.values()) for k in ("new", "resume", "done")}
+            report(f"[sweep] {len(runs)} runs ({preset.name} preset, {total} episodes each): {counts['new']} to "
+                   f"train, {counts['resume']} to resume, {counts['done']} finished (skipped)")
+        trained, failed = _drain(ray, todo, "training", progress, report)
+        if failed:
+            lines = "; ".join(f"{n}: {type(e).__name__}: {str(e).splitlines()[0][:200]}" for n, e in failed.items())
+            raise RuntimeError(f"{len(failed)} of {len(todo)} training runs failed ({lines}); the others are in {out}; "
+                               f"run the same sweep again to resume the failed ones")
+        result: dict[str, Any] = {"runs": states, "train": trained, "evaluation": None, "summary": None}
+        if eval_episodes == 0:
+            return result
+
+        # -- evaluation: every run and baseline on the same held-out scenarios, one task each ------------
+        specs = [PolicySpec(r.algo, str(r.folder / CHECKPOINT_KINDS[checkpoint])) for r in runs]
+        specs += [PolicySpec(b) for b in baselines]
+        eval_remote = ray.remote(num_cpus=1, max_calls=1)(_evaluate_task)
+        todo = {eval_remote.remote(spec, preset.to_dict(), eval_episodes, backend): spec.checkpoint or spec.name
+                for spec in specs}   # keyed by the absolute checkpoint path: _merge looks results up by it
+        parts, failed = _drain(ray, todo, "evaluation", progress, report,
+                               show=lambda n: os.path.relpath(n, out) if os.path.isabs(n) else n)
+        if failed:
+            lines = "; ".join(f"{n}: {type(e).__name__}: {str(e).splitlines()[0][:200]}" for n, e in failed.items())
+            raise RuntimeError(f"{len(failed)} evaluation tasks failed ({lines})")
+    finally:
+        if started_here:
+            ray.shutdown()
+    evaluation = _merge(parts, specs, preset, backend, eval_episodes, out)
+    write_json(evaluation, out / "evaluation.json")
+    result.update(evaluation=evaluation, summary=_summarise(evaluation, out, algos, checkpoint))
+    return result
+
+
+def _merge(parts: dict[str, dict[str, list[dict]]], specs: Sequence[Any], preset: Preset, backend: str,
+           episodes: int, out: Path) -> dict[str, Any]:
+    """One evaluation result (as :func:`pamerge.evaluate.evaluate` returns) from the per-spec task results;
+    checkpoint sources are written relative to ``out`` (``pa-qmix/seed0/policy.pt``), so the folder can move."""
+    from pamerge.evaluate import summarise
+    from pamerge.seeds import eval_seeds
+
+    merged: dict[str, list[dict]] = {}
+    for spec in specs:                                    # spec order: labels and rows in a fixed order
+        for label, rows in parts[spec.checkpoint or spec.name].items():
+            for r in rows:
+                if spec.checkpoint:
+                    r["source"] = os.path.relpath(spec.checkpoint, out)
+            merged.setdefault(label, []).extend(rows)
+    for rows in merged.values():
+        rows.sort(key=lambda r: r["seed"])                # stable: checkpoints stay in spec order per scenario
+    seeds = eval_seeds(episodes)
+    return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
+                       "policies": [{**vars(s), "checkpoint": s.checkpoint and os.path.relpath(s.checkpoint, out)}
+                                     for s in specs]},
+            "episodes": merged, "summary": summarise(merged)}
+
+
+def _summarise(evaluation: dict[str, Any], out: Path, algos: Sequence[str], checkpoint: str) -> dict[str, Any]:
+    """Seed-level summary -> summary.json, summary.md (printed by the CLI) and the strip plot seeds.png."""
+    from pamerge.checkpoint import atomic_write
+    from pamerge.plots import seed_strip
+    from pamerge.stats import seed_summary
+
+    pairs = [(a, b) for i, a in enumerate(algos) for b in algos[i + 1:]]
+    summary = seed_summary(evaluation, compare_pairs=pairs)
+    summary["checkpoint"] = CHECKPOINT_KINDS[checkpoint]
+    atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+    atomic_write(out / "summary.md", lambda tmp: tmp.write_text(summary_markdown(summary) + "\n"))
+    import matplotlib.pyplot as plt
+
+    fig = seed_strip(evaluation, summary, out=out / "seeds")
+    plt.close(fig)
+    return summary
+
+
+def _fmt(x: float, digits: int) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
+
+
+def summary_markdown(summary: dict[str, Any], metrics: Sequence[str] = ("collisions", "collision_free",
+                                                                        "mean_speed", "reward")) -> str:
+    """The seed-level table (mean ± 95% t half-width over seeds; one-run baselines: mean and scenario
+    bootstrap interval) and each test as a Markdown text."""
+    head = "| policy | seeds | scenarios/seed | " + " | ".join(metrics) + " |"
+    lines = [head, "|" + " --- |" * (len(metrics) + 3)]
+    for label, s in summary["labels"].items():
+        if s["seeds"] > 1:
+            cells = [f"{_fmt(s[m]['mean'], 3)} ± {_fmt(s[m]['ci95'], 3)}" for m in metrics]
+        else:
+            cells = [f"{_fmt(s[m]['mean'], 3)} [{_fmt(s[m]['boot_low'], 3)}, {_fmt(s[m]['boot_high'], 3)}]"
+                     for m in metrics]
+        lines.append(f"| {label} | {s['seeds']} | {s['scenarios']} | " + " | ".join(cells) + " |")
+    lines += ["", "Learned policies: mean ± 95% t half-width over training seeds (scenarios averaged within a seed "
+              f"first; evaluated file: {summary.get('checkpoint', 'policy.pt')}). Single-run baselines: mean "
+              "[95% bootstrap interval over scenarios]."]
+    for name, tests in summary["tests"].items():
+        lines += ["", f"**{name}** (over seed means; diff = first - second):", ""]
+        for m in metrics:
+            t = tests[m]
+            kind = "exact" if t["perm_exact"] else "Monte Carlo"
+            lines.append(f"- {m}: diff {_fmt(t['diff'], 3)} [95% CI {_fmt(t['diff_low'], 3)}, "
+                         f"{_fmt(t['diff_high'], 3)}], Hedges' g {_fmt(t['hedges_g'], 2)}; Welch t = "
+                         f"{_fmt(t['welch_t'], 2)} (df {_fmt(t['welch_df'], 1)}), p = {_fmt(t['welch_p'], 4)}; "
+                         f"permutation p = {_fmt(t['perm_p'], 4)} ({kind}, {t['labellings']} labellings)")
+    return "\n".join(lines)

@@ -1,0 +1,120 @@
+"""`pamerge sweep` on a real local Ray: a 2-task tiny sweep, its folders and summary, skip and resume, the same
+metrics as a plain `train` run, and the errors a user can make."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from pamerge.cli import main
+from pamerge.config import PRESETS
+from pamerge.sweep import import_ray, parse_seeds, sweep
+from pamerge.train import train
+
+ray = pytest.importorskip("ray")   # in the dev install; `pip install 'pamerge[sweep]'` elsewhere
+TINY = PRESETS["tiny"]
+
+
+def _rows(run: Path) -> list[dict]:
+    """A run's metrics.csv without its timing column."""
+    with open(run / "metrics.csv", newline="") as fh:
+        return [{k: v for k, v in r.items() if k != "wall_time"} for r in csv.DictReader(fh)]
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the module (starting one takes several seconds); sweep() uses it and leaves it up."""
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 2**20)
+    yield ray
+    ray.shutdown()
+
+
+def test_tiny_sweep_trains_resumes_skips_and_matches_plain_train(local_ray, tmp_path):
+    out = tmp_path / "sweep"
+    # A killed task: vqmix seed 0 stopped after its 2nd checkpoint, before policy.pt (the tiny preset
+    # checkpoints every episode). The sweep must resume it, and train pa-qmix seed 0 from scratch.
+    train(TINY, "vqmix", 0, out / "vqmix" / "seed0", episodes=2, progress=False)
+    (out / "vqmix" / "seed0" / "policy.pt").unlink()
+    lines: list[str] = []
+    result = sweep(TINY, ["pa-qmix", "vqmix"], [0], out, eval_episodes=2, baselines=["idm"], report=lines.append)
+    assert result["runs"] == {"pa-qmix/seed0": "new", "vqmix/seed0": "resume"}
+    assert any("training 2/2 done" in line for line in lines) and any("evaluation 3/3 done" in line for line in lines)
+    for algo in ("pa-qmix", "vqmix"):
+        run = out / algo / "seed0"
+        for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "best.pt"):
+            assert (run / name).exists(), f"{run / name} missing"
+        assert len(_rows(run)) == TINY.train.episodes
+    for name in ("evaluation.json", "summary.json", "summary.md", "seeds.png"):
+        assert (out / name).exists()
+
+    # The evaluation holds every run and baseline on the same 2 held-out scenarios; sources are relative.
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert sorted(evaluation["episodes"]) == ["idm", "pa-qmix", "vqmix"]
+    assert {r["source"] for r in evaluation["episodes"]["pa-qmix"]} == {"pa-qmix/seed0/policy.pt"}
+    assert [r["seed"] for r in evaluation["episodes"]["idm"]] == [10**9, 10**9 + 1]
+    summary = json.loads((out / "summary.json").read_text())
+    for label in ("pa-qmix", "vqmix", "idm"):
+        s = summary["labels"][label]
+        assert s["seeds"] == 1 and s["scenarios"] == 2
+        rows = evaluation["episodes"][label]
+        assert s["collisions"]["mean"] == pytest.approx(sum(r["collisions"] for r in rows) / len(rows))
+    assert summary["tests"]["pa-qmix vs vqmix"]["collisions"]["labellings"] == 2   # 1 seed a side
+    assert "| pa-qmix | 1 | 2 |" in (out / "summary.md").read_text()
+
+    # A Ray worker trains exactly what `pamerge train` trains in this process, and a resumed task
+    # continues exactly as an uninterrupted run.
+    for algo in ("pa-qmix", "vqmix"):
+        plain = train(TINY, algo, 0, tmp_path / f"plain-{algo}", progress=False)
+        assert _rows(out / algo / "seed0") == _rows(plain), algo
+
+    # A second call finds both runs finished: nothing is trained again.
+    before = (out / "pa-qmix" / "seed0" / "policy.pt").stat().st_mtime_ns
+    again = sweep(TINY, ["pa-qmix", "vqmix"], [0], out, eval_episodes=0, report=lines.append)
+    assert again["runs"] == {"pa-qmix/seed0": "done", "vqmix/seed0": "done"} and again["train"] == {}
+    assert (out / "pa-qmix" / "seed0" / "policy.pt").stat().st_mtime_ns == before
+
+    # The same folder with another configuration is refused before anything runs.
+    with pytest.raises(ValueError, match="another configuration .*preset"):
+        sweep(PRESETS["small"], ["pa-qmix"], [0], out, eval_episodes=0)
+    with pytest.raises(ValueError, match="finished run of 3 episodes, the sweep asks for 5"):
+        sweep(TINY, ["pa-qmix"], [0], out, episodes=5, eval_episodes=0)
+
+
+def test_parse_seeds_ranges_lists_and_errors():
+    assert parse_seeds("0-9") == list(range(10))
+    assert parse_seeds("0,2,5") == [0, 2, 5]
+    assert parse_seeds("5, 0-2,2") == [0, 1, 2, 5]
+    for bad in ("", "0-x", "5-2", "a", "1,,2", "-3"):
+        with pytest.raises(ValueError, match="seeds"):
+            parse_seeds(bad)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seeds", "0-x"], "--seeds = '0-x' is invalid"),
+    (["--algo", "qmix"], "--algo = 'qmix' is invalid: choose from ['pa-qmix', 'vqmix']"),
+    (["--baselines", "idm,idm-slow"], "--baselines = 'idm-slow' is invalid"),
+    (["--checkpoint-kind", "last"], None),                       # argparse's own choice error
+    (["--eval-episodes", "-1"], "--eval-episodes = -1 is invalid"),
+    (["--num-cpus", "0"], "--num-cpus = 0 is invalid"),
+])
+def test_cli_errors_are_one_line(tmp_path, capsys, args, message):
+    try:
+        code = main(["sweep", "--preset", "tiny", "--seeds", "0", "--out", str(tmp_path / "s"), *args])
+    except SystemExit as exit_:                                   # argparse exits with status 2
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    if message:
+        assert f"pamerge: error: {message}" in err
+
+
+def test_missing_ray_says_how_to_install(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)                 # `import ray` now raises ImportError
+    with pytest.raises(RuntimeError, match=r"pip install 'pamerge\[sweep\]'"):
+        import_ray()
+    assert main(["sweep", "--preset", "tiny", "--seeds", "0", "--out", str(tmp_path / "s")]) == 2
+    assert "needs Ray, which is not installed: pip install 'pamerge[sweep]'" in capsys.readouterr().err
