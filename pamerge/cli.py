@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
 
-    w = sub.add_parser("sweep", parents=[debug], help="train (algo, seed) runs as Ray tasks, evaluate, summarise over seeds")
+    w = sub.add_parser("sweep", parents=[debug],
+                       help="train (algo, seed) runs as Ray tasks, evaluate them, summarise over seeds")
     w.add_argument("--algo", default="pa-qmix,vqmix", help="comma-separated algorithms (default pa-qmix,vqmix)")
     w.add_argument("--seeds", default="0-9", help="training seeds: 0-9 (range, ends included), 0,2,5 or 0-3,7")
     w.add_argument("--preset", choices=sorted(PRESETS), default="small")

@@ -263,7 +263,7 @@ def sweep(preset: Preset, algos: Sequence[str], seeds: Sequence[int], out: Path 
         # -- evaluation: every run and baseline on the same held-out scenarios, one task each ------------
         specs = [PolicySpec(r.algo, str(r.folder / CHECKPOINT_KINDS[checkpoint])) for r in runs]
         specs += [PolicySpec(b) for b in baselines]
-        eval_remote = ray.remote(num_cpus=1, max_calls=1)(_evaluate_task)
+        eval_remote = ray.remote(num_cpus=1)(_evaluate_task)      # self-contained: a worker may run several
         todo = {eval_remote.remote(spec, preset.to_dict(), eval_episodes, backend): spec.checkpoint or spec.name
                 for spec in specs}   # keyed by the absolute checkpoint path: _merge looks results up by it
         parts, failed = _drain(ray, todo, "evaluation", progress, report,
