@@ -134,18 +134,22 @@ def import_ray() -> Any:
 
 # -- what runs on a Ray worker ---------------------------------------------------------------------------
 
-def _train_task(preset_dict: dict, algo: str, seed: int, folder: str, backend: str, episodes: int,
-                resume: bool) -> dict[str, Any]:
-    """Train one run in this (fresh) worker process; returns timing and the thread settings it ran with."""
+def _train_task(preset_dict: dict, algo: str, seed: int, folder: str, backend: str, episodes: int) -> dict[str, Any]:
+    """Train one run in this (fresh) worker process; returns timing and the thread settings it ran with.
+
+    Whether to resume is decided here, from the folder, not by the driver: Ray retries a task whose
+    worker died, and the retry must continue from the checkpoint the dead worker left.
+    """
     import torch
 
     from pamerge.train import train
 
     t0 = time.perf_counter()
+    resume = (Path(folder) / "checkpoint.pt").exists()
     train(Preset.from_dict(preset_dict), algo, seed, folder, backend=backend, resume=resume, episodes=episodes,
           progress=False)
     env = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "ATEN_CPU_CAPABILITY")}
-    return {"seconds": time.perf_counter() - t0, "pid": os.getpid(), "env": env,
+    return {"seconds": time.perf_counter() - t0, "pid": os.getpid(), "resumed": resume, "env": env,
             "torch_threads_after": torch.get_num_threads()}
 
 
@@ -245,8 +249,8 @@ def sweep(preset: Preset, algos: Sequence[str], seeds: Sequence[int], out: Path 
                    f"{time.perf_counter() - t0:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} CPUs")
     try:
         train_remote = ray.remote(num_cpus=1, max_calls=1)(_train_task)
-        todo = {train_remote.remote(preset.to_dict(), r.algo, r.seed, str(r.folder), backend, total,
-                                    states[r.name] == "resume"): r.name for r in runs if states[r.name] != "done"}
+        todo = {train_remote.remote(preset.to_dict(), r.algo, r.seed, str(r.folder), backend, total): r.name
+                for r in runs if states[r.name] != "done"}
         if progress:
             counts = {k: sum(v == k for v in states.values()) for k in ("new", "resume", "done")}
             report(f"[sweep] {len(runs)} runs ({preset.name} preset, {total} episodes each): {counts['new']} to "
