@@ -27,8 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from pamerge.algorithms import ALGOS, get_algorithm
-from pamerge.checkpoint import CheckpointError, check_writable_dir, load_checkpoint
+from pamerge.algorithms import ALGOS
+from pamerge.checkpoint import check_writable_dir, load_checkpoint
 from pamerge.config import Preset
 from pamerge.seeds import check_seed
 
@@ -212,8 +212,6 @@ def sweep(preset: Preset, algos: Sequence[str], seeds: Sequence[int], out: Path 
     from pamerge.policies import POLICY_NAMES
 
     algos = parse_names(algos, ALGOS, "--algo")
-    for a in algos:
-        get_algorithm(a)
     if not algos:
         raise ValueError(f"--algo is empty: choose from {list(ALGOS)}")
     seeds = [check_seed(s, "--seeds value") for s in seeds]
@@ -266,6 +264,11 @@ def sweep(preset: Preset, algos: Sequence[str], seeds: Sequence[int], out: Path 
 
         # -- evaluation: every run and baseline on the same held-out scenarios, one task each ------------
         specs = [PolicySpec(r.algo, str(r.folder / CHECKPOINT_KINDS[checkpoint])) for r in runs]
+        missing = [s.checkpoint for s in specs if not Path(str(s.checkpoint)).exists()]
+        if missing:
+            raise ValueError(f"{len(missing)} runs have no {CHECKPOINT_KINDS[checkpoint]} (e.g. {missing[0]}); a run "
+                             f"writes best.pt only when its preset validates (validation_episodes > 0): use "
+                             f"--checkpoint-kind final")
         specs += [PolicySpec(b) for b in baselines]
         eval_remote = ray.remote(num_cpus=1)(_evaluate_task)      # self-contained: a worker may run several
         todo = {eval_remote.remote(spec, preset.to_dict(), eval_episodes, backend): spec.checkpoint or spec.name
