@@ -105,9 +105,10 @@ def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{cfg_path} cannot be read ({err}); move the folder away or choose another --out") from None
     if found != config:
-        keys = sorted(k for k in set(found) | set(config) if found.get(k) != config.get(k))
-        raise ValueError(f"{run.folder} was trained with another configuration (differs in {', '.join(keys)}); "
-                         f"use the same --preset/--backend as before, or another --out")
+        diffs = _differences(found, config)
+        shown = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, a, b in diffs[:3]) + (" ..." if len(diffs) > 3 else "")
+        raise ValueError(f"{run.folder} was trained with another configuration ({shown}); use the same "
+                         f"--preset/--backend as before, or another --out")
     policy = run.folder / "policy.pt"
     if policy.exists():
         done = int(load_checkpoint(policy).get("episodes", -1))
@@ -121,6 +122,22 @@ def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
             raise ValueError(f"{run.folder} has already trained {done} episodes, the sweep asks for {episodes}")
         return "resume"
     return "new"
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "absent"
+
+
+_ABSENT = _Absent()
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted key, value in a, value in b)`` for every leaf where two JSON configs differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str)
+                for d in _differences(a.get(k, _ABSENT), b.get(k, _ABSENT), f"{path}.{k}" if path else str(k))]
+    return [] if a == b else [(path, a, b)]
 
 
 def import_ray() -> Any:

@@ -78,7 +78,7 @@ def test_tiny_sweep_trains_resumes_skips_and_matches_plain_train(local_ray, tmp_
     assert (out / "pa-qmix" / "seed0" / "policy.pt").stat().st_mtime_ns == before
 
     # The same folder with another configuration is refused before anything runs.
-    with pytest.raises(ValueError, match="another configuration .*preset"):
+    with pytest.raises(ValueError, match=r"another configuration \(preset.model.d_model: 16 there, 32 now"):
         sweep(PRESETS["small"], ["pa-qmix"], [0], out, eval_episodes=0)
     with pytest.raises(ValueError, match="finished run of 3 episodes, the sweep asks for 5"):
         sweep(TINY, ["pa-qmix"], [0], out, episodes=5, eval_episodes=0)
