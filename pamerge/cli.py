@@ -264,7 +264,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("pamerge: interrupted; a training run can continue with --resume", file=sys.stderr)
+        again = "run the same sweep again: finished runs are skipped, the others resumed" if a.command == "sweep" \
+            else "a training run can continue with --resume"
+        print(f"pamerge: interrupted; {again}", file=sys.stderr)
         return 130
     return 0
 
