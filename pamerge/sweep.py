@@ -345,6 +345,11 @@ def _summarise(evaluation: dict[str, Any], out: Path, algos: Sequence[str], chec
     return summary
 
 
+def _seed_names(per_seed: dict[str, float]) -> list[str]:
+    """``pa-qmix/seed3/policy.pt`` -> ``seed3`` (the run folder's name); other sources as they are."""
+    return [Path(src).parent.name if Path(src).suffix == ".pt" and Path(src).parent.name else src for src in per_seed]
+
+
 def _fmt(x: float, digits: int) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -365,6 +370,11 @@ def summary_markdown(summary: dict[str, Any], metrics: Sequence[str] = ("collisi
     lines += ["", "Learned policies: mean ± 95% t half-width over training seeds (scenarios averaged within a seed "
               f"first; evaluated file: {summary.get('checkpoint', 'policy.pt')}). Single-run baselines: mean "
               "[95% bootstrap interval over scenarios]."]
+    per_seed = [f"- {label} {m} per seed ({', '.join(_seed_names(s[m]['per_seed']))}): "
+                + ", ".join(f"{v:.3f}" for v in s[m]["per_seed"].values())
+                for label, s in summary["labels"].items() if s["seeds"] > 1
+                for m in dict.fromkeys((metrics[0], *(k for k in ("mean_speed",) if k in metrics)))]
+    lines += [""] + per_seed if per_seed else []
     for name, tests in summary["tests"].items():
         lines += ["", f"**{name}** (over seed means; diff = first - second):", ""]
         for m in metrics:

@@ -12,7 +12,8 @@ import pytest
 
 from pamerge.cli import main
 from pamerge.config import PRESETS
-from pamerge.sweep import import_ray, parse_seeds, sweep
+from pamerge.stats import seed_summary
+from pamerge.sweep import import_ray, parse_seeds, summary_markdown, sweep
 from pamerge.train import train
 
 ray = pytest.importorskip("ray")   # in the dev install; `pip install 'pamerge[sweep]'` elsewhere
@@ -82,6 +83,22 @@ def test_tiny_sweep_trains_resumes_skips_and_matches_plain_train(local_ray, tmp_
         sweep(PRESETS["small"], ["pa-qmix"], [0], out, eval_episodes=0)
     with pytest.raises(ValueError, match="finished run of 3 episodes, the sweep asks for 5"):
         sweep(TINY, ["pa-qmix"], [0], out, episodes=5, eval_episodes=0)
+
+
+def test_summary_markdown_reports_seeds_baselines_and_the_test():
+    rows = {"pa-qmix": [{"source": f"pa-qmix/seed{k}/policy.pt", "seed": j, "collisions": c,
+                         "collision_free": 1 - c, "mean_speed": 20.0 + k, "reward": 100.0}
+                        for k, c in enumerate((0.0, 0.5, 0.0)) for j in range(2)],
+            "vqmix": [{"source": f"vqmix/seed{k}/policy.pt", "seed": j, "collisions": 1.0, "collision_free": 0.0,
+                       "mean_speed": 15.0, "reward": 50.0 + k} for k in range(3) for j in range(2)],
+            "idm": [{"source": "idm", "seed": j, "collisions": 0.0, "collision_free": 1.0, "mean_speed": 12.0,
+                     "reward": 80.0} for j in range(2)]}
+    metrics = ["collisions", "collision_free", "mean_speed", "reward"]
+    text = summary_markdown(seed_summary({"episodes": rows}, metrics=metrics, n_boot=50), metrics)
+    assert "| pa-qmix | 3 | 2 | 0.167 ± 0.717 |" in text              # t(2) = 4.303: 4.303 * 0.2887 / sqrt(3)
+    assert "| idm | 1 | 2 | 0.000 [0.000, 0.000] |" in text
+    assert "- pa-qmix collisions per seed (seed0, seed1, seed2): 0.000, 0.500, 0.000" in text
+    assert "- collisions: diff -0.833" in text and "(exact, 20 labellings)" in text
 
 
 def test_parse_seeds_ranges_lists_and_errors():
