@@ -154,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--algo", default="pa-qmix,vqmix", help="comma-separated algorithms (default pa-qmix,vqmix)")
     w.add_argument("--seeds", default="0-9", help="training seeds: 0-9 (range, ends included), 0,2,5 or 0-3,7")
     w.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one field of the preset for every run, as in train (repeatable)")
     w.add_argument("--backend", choices=BACKENDS, default="sumo")
     w.add_argument("--out", type=Path, required=True, help="sweep folder: <algo>/seed<k>/ runs, evaluation, summary")
     w.add_argument("--address", default=None, help="an existing Ray cluster (default: start a local Ray)")
@@ -281,7 +283,8 @@ def _sweep(a: argparse.Namespace) -> None:
         raise ValueError(f"--num-cpus = {a.num_cpus} is invalid: must be >= 1")
     if a.address and a.num_cpus is not None:
         raise ValueError("--num-cpus sizes a local Ray; it cannot be combined with --address (the cluster has its own)")
-    result = sweep(get_preset(a.preset), a.algo.split(","), parse_seeds(a.seeds), a.out, address=a.address,
+    preset = apply_overrides(get_preset(a.preset), a.overrides)
+    result = sweep(preset, a.algo.split(","), parse_seeds(a.seeds), a.out, address=a.address,
                    num_cpus=a.num_cpus, backend=a.backend, episodes=a.episodes, eval_episodes=a.eval_episodes,
                    baselines=[b for b in a.baselines.split(",") if b], checkpoint=a.checkpoint_kind)
     if result["summary"] is not None:

@@ -104,6 +104,10 @@ def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
         found = json.loads(cfg_path.read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{cfg_path} cannot be read ({err}); move the folder away or choose another --out") from None
+    try:   # compare presets as Presets (as train --resume does): a field added since reads back at its default
+        found = {**found, "preset": json.loads(json.dumps(Preset.from_dict(found["preset"]).to_dict()))}
+    except (KeyError, TypeError, ValueError):
+        pass   # not a readable preset: the differences below say what does not match
     if found != config:
         diffs = _differences(found, config)
         shown = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, a, b in diffs[:3]) + (" ..." if len(diffs) > 3 else "")

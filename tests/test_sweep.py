@@ -13,7 +13,7 @@ import pytest
 from pamerge.cli import main
 from pamerge.config import PRESETS
 from pamerge.stats import seed_summary
-from pamerge.sweep import import_ray, parse_seeds, summary_markdown, sweep
+from pamerge.sweep import RunSpec, import_ray, parse_seeds, run_config, run_state, summary_markdown, sweep
 from pamerge.train import train
 
 ray = pytest.importorskip("ray")   # in the dev install; `pip install 'pamerge[sweep]'` elsewhere
@@ -78,6 +78,13 @@ def test_tiny_sweep_trains_resumes_skips_and_matches_plain_train(local_ray, tmp_
     assert again["runs"] == {"pa-qmix/seed0": "done", "vqmix/seed0": "done"} and again["train"] == {}
     assert (out / "pa-qmix" / "seed0" / "policy.pt").stat().st_mtime_ns == before
 
+    # A run whose config.json predates a config field (read back at its default) is the same run.
+    cfg = json.loads((out / "pa-qmix" / "seed0" / "config.json").read_text())
+    del cfg["preset"]["train"]["lr_decay_to"]
+    (out / "pa-qmix" / "seed0" / "config.json").write_text(json.dumps(cfg))
+    assert run_state(RunSpec("pa-qmix", 0, out / "pa-qmix" / "seed0"), run_config(TINY, "pa-qmix", 0, "sumo"),
+                     TINY.train.episodes) == "done"
+
     # The same folder with another configuration is refused before anything runs.
     with pytest.raises(ValueError, match=r"another configuration \(preset.model.d_model: 16 there, 32 now"):
         sweep(PRESETS["small"], ["pa-qmix"], [0], out, eval_episodes=0)
@@ -117,6 +124,7 @@ def test_parse_seeds_ranges_lists_and_errors():
     (["--checkpoint-kind", "last"], None),                       # argparse's own choice error
     (["--eval-episodes", "-1"], "--eval-episodes = -1 is invalid"),
     (["--num-cpus", "0"], "--num-cpus = 0 is invalid"),
+    (["--set", "train.lr=fast"], "--set train.lr='fast' is invalid: expected a number"),
 ])
 def test_cli_errors_are_one_line(tmp_path, capsys, args, message):
     try:
