@@ -1,4 +1,4 @@
-"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``demo``, ``bench``.
+"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``bench``.
 
 ``pamerge train --set SECTION.FIELD=VALUE`` (repeatable) changes one field of the preset
 (:func:`apply_overrides`), e.g. ``--set model.history_features=relative``; the run's ``config.json`` and
@@ -153,6 +153,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compare", action="store_true",
                    help="also record IDM on the same seed, in the same file (roads one above the other)")
 
+    w = sub.add_parser("sweep", parents=[debug],
+                       help="train (algo, seed) runs as Ray tasks, evaluate them, summarise over seeds")
+    w.add_argument("--algo", default="pa-qmix,vqmix", help="comma-separated algorithms (default pa-qmix,vqmix)")
+    w.add_argument("--seeds", default="0-9", help="training seeds: 0-9 (range, ends included), 0,2,5 or 0-3,7")
+    w.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    w.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one field of the preset for every run, as in train (repeatable)")
+    w.add_argument("--backend", choices=BACKENDS, default="sumo")
+    w.add_argument("--out", type=Path, required=True, help="sweep folder: <algo>/seed<k>/ runs, evaluation, summary")
+    w.add_argument("--address", default=None, help="an existing Ray cluster (default: start a local Ray)")
+    w.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    w.add_argument("--episodes", type=int, default=None, help="training episodes per run (default: the preset's)")
+    w.add_argument("--eval-episodes", type=int, default=100, help="held-out scenarios per run and baseline (0: skip)")
+    w.add_argument("--baselines", default="idm,random", help="comma-separated baselines to evaluate beside the runs")
+    w.add_argument("--checkpoint-kind", choices=("final", "best"), default="final",
+                   help="evaluate each run's policy.pt (final, default) or best.pt (best validation check)")
+
     d = sub.add_parser("demo", parents=[debug], help="train PA-QMIX and VQMIX, evaluate against IDM, write figures")
     d.add_argument("--out", type=Path, default=Path("runs/demo"))
     d.add_argument("--preset", choices=sorted(PRESETS), default="small")
@@ -263,6 +280,22 @@ def _record(a: argparse.Namespace) -> None:
         env.close()
 
 
+def _sweep(a: argparse.Namespace) -> None:
+    from pamerge.sweep import parse_seeds, summary_markdown, sweep
+
+    if a.num_cpus is not None and a.num_cpus < 1:
+        raise ValueError(f"--num-cpus = {a.num_cpus} is invalid: must be >= 1")
+    if a.address and a.num_cpus is not None:
+        raise ValueError("--num-cpus sizes a local Ray; it cannot be combined with --address (the cluster has its own)")
+    preset = apply_overrides(get_preset(a.preset), a.overrides)
+    result = sweep(preset, a.algo.split(","), parse_seeds(a.seeds), a.out, address=a.address,
+                   num_cpus=a.num_cpus, backend=a.backend, episodes=a.episodes, eval_episodes=a.eval_episodes,
+                   baselines=[b for b in a.baselines.split(",") if b], checkpoint=a.checkpoint_kind)
+    if result["summary"] is not None:
+        print(summary_markdown(result["summary"]))
+        print(f"[sweep] written to {a.out}: evaluation.json, summary.json, summary.md, seeds.png")
+
+
 def _demo(a: argparse.Namespace) -> None:
     from pamerge.evaluate import PolicySpec, evaluate, write_json
     from pamerge.plots import evaluation_comparison, summary_table, training_curves
@@ -318,7 +351,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pamerge.train import TrainingDiverged
 
     a = build_parser().parse_args(argv)
-    handlers = {"train": _train, "evaluate": _evaluate, "record": _record, "demo": _demo, "bench": _bench}
+    handlers = {"train": _train, "evaluate": _evaluate, "record": _record, "sweep": _sweep, "demo": _demo,
+                "bench": _bench}
     try:
         handlers[a.command](a)
     except TrainingDiverged as err:
@@ -332,7 +366,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("pamerge: interrupted; a training run can continue with --resume", file=sys.stderr)
+        again = "run the same sweep again: finished runs are skipped, the others resumed" if a.command == "sweep" \
+            else "a training run can continue with --resume"
+        print(f"pamerge: interrupted; {again}", file=sys.stderr)
         return 130
     return 0
 
