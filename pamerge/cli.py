@@ -323,7 +323,32 @@ def _demo(a: argparse.Namespace) -> None:
     (out / "summary.md").write_text(f"# pamerge demo ({a.preset} preset, training seed {a.seed}, "
                                     f"{a.eval_episodes} held-out episodes)\n\n{table}\n")
     print(table)
+    print(_demo_among_shipped(result, a.preset, a.seed))
     print(f"[demo] done in {time.perf_counter() - t0:.0f} s; figures and summary.md in {out}")
+
+
+def _demo_among_shipped(result: dict, preset: str, seed: int) -> str:
+    """Where the demo's training seed falls among the shipped seeds (their ``policy.pt``, on the same
+    held-out scenarios): a demo run is one more draw from the seed distribution, exact only on the CPU
+    type that made the shipped runs."""
+    from pamerge.pretrained import load_evaluation
+    from pamerge.stats import place_among, shipped_seed_values
+
+    try:
+        shipped = load_evaluation(preset)
+    except (ValueError, OSError):
+        return f"[demo] no shipped {preset!r} results to compare this seed with"
+    lines = [f"[demo] this run (training seed {seed}) among the shipped {preset!r} training seeds, collisions per "
+             f"episode of policy.pt on the same held-out scenarios:"]
+    for algo in ALGOS:
+        rows = result["episodes"].get(algo, [])
+        if not rows:
+            continue
+        scenarios = [int(r["seed"]) for r in rows]
+        others = shipped_seed_values(shipped, f"{algo}-final", "collisions", scenarios)
+        mine = float(sum(float(r["collisions"]) for r in rows) / len(rows))
+        lines.append(f"  {algo:<8} {place_among(mine, list(others.values())) if others else f'{mine:.3g} (no shipped seeds on these scenarios)'}")
+    return "\n".join(lines)
 
 
 def _bench(a: argparse.Namespace) -> None:

@@ -8,13 +8,15 @@ with the same algorithm (training seeds) are pooled under one label. libsumo run
 per process, so ``workers > 1`` evaluates in subprocesses. Each policy runs in the env
 :func:`pamerge.policies.make_env` builds for it (``idm-fast`` raises the IDM's desired speed).
 
-Collisions under both criteria, from one simulation (:func:`run_scored_episode`): ``collisions``
-follows ``ScenarioConfig.collision_criterion`` (it ends the episode); ``collisions_overlap`` and
-``collisions_mingap`` are the collisions of the first step with a collision under each criterion (0 if
-none). SUMO detects both in every step (:mod:`pamerge.sumo.simulator`), and detecting changes nothing
-in the trajectories, so:
+Collisions (:func:`run_scored_episode`): ``collisions`` follows ``ScenarioConfig.collision_criterion``
+(it ends the episode); ``collisions_overlap`` and ``collisions_mingap`` are the collisions of the first
+step with a collision under each criterion the simulator measured (0 if none). By default SUMO
+measures the configured criterion only (exact, :mod:`pamerge.sumo.simulator`); for the other, evaluate
+again with the other ``collision_criterion``. With ``SumoSimulator(single_criterion=False)`` SUMO
+reports both from one simulation by classifying its minGap reports; that is close but not exact (an
+overlap can be found one step late, see :mod:`pamerge.sumo.simulator`). With it:
 
-* under the default ``"overlap"`` criterion, ``collisions_mingap`` is **exactly** what an evaluation
+* under the default ``"overlap"`` criterion, ``collisions_mingap`` is what an evaluation
   with ``collision_criterion="mingap"`` reports as ``collisions``: every minGap violation comes no
   later than the overlap it precedes, the two runs are the same up to the first one, and there the
   mingap run ends. (For the random policy this holds episode by episode given its draws; a mingap

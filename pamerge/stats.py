@@ -25,7 +25,7 @@ import numpy as np
 
 from pamerge.evaluate import confidence_interval
 
-__all__ = ["SEED_METRICS", "EXACT_LIMIT", "t_sf", "t_quantile", "seed_means", "seed_interval",
+__all__ = ["SEED_METRICS", "shipped_seed_values", "place_among", "EXACT_LIMIT", "t_sf", "t_quantile", "seed_means", "seed_interval",
            "hierarchical_bootstrap", "welch_test", "permutation_test", "hedges_g", "compare", "seed_summary"]
 
 SEED_METRICS = ("collisions", "collision_free", "mean_speed", "mean_speed_ramp", "reward", "fuel_g",
@@ -282,3 +282,26 @@ def seed_summary(result: Mapping[str, Any], metrics: Sequence[str] = SEED_METRIC
                       f"numpy seed {seed}); tests over seed means: Welch t and a two-sided permutation test "
                       f"(exact up to {EXACT_LIMIT} labellings), effect size = difference of means (Welch 95% CI) "
                       f"and Hedges' g"}
+
+
+def shipped_seed_values(result: Mapping[str, Any], label: str, metric: str, scenario_seeds: Sequence[int]) -> dict[str, float]:
+    """``{source: mean of metric}`` for ``label`` in an evaluation ``result``, over ``scenario_seeds`` only
+    (so a shorter evaluation compares with the same scenarios of a longer one); sources missing some of
+    those scenarios are left out."""
+    wanted = {int(s) for s in scenario_seeds}
+    groups: dict[str, dict[int, float]] = {}
+    for r in result["episodes"].get(label, []):
+        if int(r["seed"]) in wanted:
+            groups.setdefault(str(r.get("source", "")), {})[int(r["seed"])] = float(r[metric])
+    return {src: float(np.mean(list(v.values()))) for src, v in groups.items() if len(v) == len(wanted)}
+
+
+def place_among(value: float, others: Sequence[float]) -> str:
+    """Where ``value`` falls in ``others`` (e.g. a new training seed among the shipped ones), in words:
+    ``"0.12: 3rd lowest of 6 (the others 0.05 .. 0.30)"``."""
+    xs = sorted(float(x) for x in others)
+    if not xs:
+        return f"{value:.3g} (nothing to compare with)"
+    rank = 1 + sum(x < value for x in xs)
+    suffix = {1: "st", 2: "nd", 3: "rd"}.get(rank if rank < 20 else rank % 10, "th")
+    return f"{value:.3g}: {rank}{suffix} lowest of {len(xs) + 1} (the others {xs[0]:.3g} .. {xs[-1]:.3g})"

@@ -96,21 +96,19 @@ def test_new_baselines_run_on_the_highway_backends(backend):
     assert "collisions_overlap" in s["idm"] and "collisions_mingap" not in s["idm"]   # overlaps only
 
 
-def test_evaluate_cli_with_the_four_baselines_writes_both_collision_columns(tmp_path, capsys):
+def test_evaluate_cli_with_the_four_baselines_writes_the_collision_column_it_measured(tmp_path, capsys):
     out = tmp_path / "x.json"
     assert main(["evaluate", "--policy", "idm", "idm-blind", "idm-fast", "random", "--preset", "tiny",
                  "--episodes", "2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "collisions_overlap" in printed and "collisions_mingap" in printed and "idm-blind" in printed
+    assert "collisions_overlap" in printed and "idm-blind" in printed
     data = json.loads(out.read_text())
     assert set(data["summary"]) == set(BASELINES)
     for label, summary in data["summary"].items():
-        assert {"collisions", "collisions_overlap", "collisions_mingap"} <= set(summary)
+        # by default SUMO measures the configured criterion only (exact episodes): overlaps
+        assert {"collisions", "collisions_overlap"} <= set(summary) and "collisions_mingap" not in summary
         for row in data["episodes"][label]:
-            # default criterion "overlap": the episode's collisions are its overlaps; minGap violations
-            # include every overlap, so there are at least as many episodes with one
             assert row["collisions_overlap"] == row["collisions"]
-            assert (row["collisions_mingap"] > 0) >= (row["collisions_overlap"] > 0)
     assert main(["evaluate", "--policy", "idm-fastest", "--preset", "tiny", "--out", str(out)]) == 2
     assert "idm-fastest" in capsys.readouterr().err
 

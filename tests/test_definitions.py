@@ -1,6 +1,7 @@
 """Definitions as options: the collision criterion and the waiting-term reading (real SUMO runs)."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from pamerge.config import PRESETS, Preset, RewardWeights, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.evaluate import PolicySpec, evaluate, run_scored_episode
 from pamerge.policies import IDMPolicy, make_policy
+from pamerge.scenario import sample_vehicles
 from pamerge.reward import reward_terms, waiting_time
 from pamerge.runner import run_episode
 from pamerge.seeds import eval_seeds
@@ -52,12 +54,16 @@ def test_highway_backends_refuse_the_mingap_criterion():
             MergeEnv(cfg, backend=backend)
 
 
-def test_sumo_detects_the_stricter_criterion_by_default():
-    cfg = ScenarioConfig()
-    sim = SumoSimulator(cfg)
-    cmd = sumo_command("sumo", sim.net, sim._additional, cfg, 0)
+def test_sumo_detects_the_configured_criterion_only_by_default():
+    # the exact episodes of a run with that criterion: training and the shipped evaluations use this
+    for criterion, factor in (("overlap", "0"), ("mingap", "-1")):
+        cfg = dataclasses.replace(ScenarioConfig(), collision_criterion=criterion)
+        sim = SumoSimulator(cfg)
+        sim.start(sample_vehicles(cfg, np.random.default_rng(0)), 0, controlled=True)
+        assert sim._command[sim._command.index("--collision.mingap-factor") + 1] == factor
+        sim.close()
+    cmd = sumo_command("sumo", SumoSimulator(ScenarioConfig()).net, Path("x.add.xml"), ScenarioConfig(), 0)
     assert cmd[cmd.index("--collision.mingap-factor") + 1] == "-1" and "warn" in cmd    # SUMO's default
-    sim.close()
 
 
 def _rows(cfg, name, single, seeds):
@@ -94,7 +100,7 @@ def test_the_mingap_criterion_ends_the_episode_on_a_short_gap():
     res = evaluate([PolicySpec("idm-blind")], dataclasses.replace(SMALL, scenario=cfg), 20, progress=False)
     rows = res["episodes"]["idm-blind"]
     assert all(r["collisions"] == r["collisions_mingap"] for r in rows)
-    assert all(r["collisions_overlap"] <= r["collisions_mingap"] for r in rows)
+    assert all("collisions_overlap" not in r for r in rows)      # measured alone: the exact mingap episodes
     assert sum(r["collisions"] > 0 for r in rows) >= 1
 
 

@@ -143,3 +143,17 @@ def test_seed_strip_draws_one_dot_per_seed(tmp_path):
     assert counts == [3, 3, 1]                        # pa-qmix and vqmix seeds, the IDM diamond
     assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["pa-qmix\n(3 seeds)", "vqmix\n(3 seeds)",
                                                                     "idm\n(1 run)"]
+
+
+def test_place_among_and_shipped_seed_values_put_a_new_seed_among_the_shipped_ones():
+    from pamerge.stats import place_among, shipped_seed_values
+
+    assert place_among(0.12, [0.05, 0.30, 0.10]) == "0.12: 3rd lowest of 4 (the others 0.05 .. 0.3)"
+    assert place_among(0.01, [0.05]).startswith("0.01: 1st lowest of 2")
+    assert "nothing to compare" in place_among(0.2, [])
+    rows = [{"seed": s, "source": src, "collisions": c}
+            for src, cs in (("a", (0, 1, 1)), ("b", (0, 0, 1))) for s, c in zip((10, 11, 12), cs)]
+    result = {"episodes": {"pa-qmix-final": rows}}
+    assert shipped_seed_values(result, "pa-qmix-final", "collisions", [10, 11]) == {"a": 0.5, "b": 0.0}
+    assert shipped_seed_values(result, "pa-qmix-final", "collisions", [10, 13]) == {}   # b lacks scenario 13
+    assert shipped_seed_values(result, "vqmix-final", "collisions", [10]) == {}

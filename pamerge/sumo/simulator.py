@@ -5,7 +5,12 @@ API, so one code path drives both and they give identical trajectories for the s
 libsumo embeds SUMO in this process and allows one simulation per process: starting a second one
 takes it over, and the first then raises a clear error if used.
 
-Collisions under both criteria from one simulation (``ScenarioConfig.collision_criterion``): SUMO runs
+Collisions (``ScenarioConfig.collision_criterion``): by default SUMO detects the configured criterion
+only (``--collision.mingap-factor 0`` for ``"overlap"``, ``-1`` for ``"mingap"``) and every report counts:
+the episodes are exactly those of a run with that criterion (training, validation and the shipped
+evaluations use this).
+
+``single_criterion=False`` (opt-in) reports both criteria from one simulation: SUMO runs
 with the stricter ``mingap`` criterion, SUMO's default ``--collision.mingap-factor -1``: a bumper gap
 below ``collisionMinGapFactor`` x the follower's minGap (2.5 m) counts, the factor being its car-following
 model's default, 1 for the agents' vType (Krauss) and 0.5 for SUMO's IDM ("IDM does not drive very
@@ -17,7 +22,9 @@ factor 0; between vehicles on crossing junction lanes it is SUMO's shape-overlap
 criteria. ``Snapshot.n_overlap`` and ``n_mingap`` count both; ``n_collisions`` and ``collided`` follow
 the configured criterion, so the episode ends where a run with that criterion alone would end (checked
 episode by episode against single-criterion runs in ``tests/test_definitions.py``).
-``single_criterion=True`` runs SUMO with the configured criterion only (factor 0 or -1), to check it.
+This classification is *not* exact: for learned policies it found an overlap one step later than a
+factor-0 run in 7 of 2000 small-preset episodes (the gap SUMO tests inside its step is not the one
+``getLeader`` gives after it), which changes the episode. That is why it is not the default.
 """
 
 from __future__ import annotations
@@ -97,7 +104,7 @@ class SumoSimulator:
     """The instance running the process's one libsumo simulation, if any."""
 
     def __init__(self, cfg: ScenarioConfig, *, connection: str = "libsumo", gui: bool = False,
-                 single_criterion: bool = False) -> None:
+                 single_criterion: bool = True) -> None:
         if connection not in ("libsumo", "traci"):
             raise ValueError(f"connection = {connection!r} is invalid: use 'libsumo' or 'traci'")
         if gui and connection != "traci":
@@ -127,7 +134,7 @@ class SumoSimulator:
         sumo_home()
         binary = sumo_binary("sumo-gui" if self.gui else "sumo")
         factor = -1.0 if not self.single_criterion or self.cfg.collision_criterion == "mingap" else 0.0
-        cmd = sumo_command(binary, self.net, self._additional, self.cfg, seed, mingap_factor=factor)
+        cmd = self._command = sumo_command(binary, self.net, self._additional, self.cfg, seed, mingap_factor=factor)
         if self.connection == "libsumo":
             import libsumo
 
