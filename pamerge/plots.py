@@ -127,7 +127,7 @@ def evaluation_comparison(result: Mapping, labels: Sequence[str] | None = None,
         for k, label in enumerate(labels):
             values = np.array([r[key] for r in episodes[label]], dtype=float)
             s = result["summary"][label][key]
-            color = COLORS.get(label, f"C{k}")
+            color = COLORS.get(label, COLORS.get(label.removesuffix("-final"), f"C{k}"))   # -final: its algorithm's
             jitter = np.linspace(-0.25, 0.25, len(values)) if len(values) > 1 else np.zeros(1)
             ax.scatter(k + jitter, values, s=6, color=color, alpha=0.35)
             ax.errorbar(k, s["mean"], yerr=s["ci95"], fmt="o", color="black", capsize=4, zorder=3)
@@ -161,7 +161,7 @@ def seed_strip(result: Mapping, summary: Mapping | None = None, panels: Sequence
     for ax, (key, title) in zip(axes[0], panels):
         for k, label in enumerate(labels):
             s = stats[label][key]
-            color = COLORS.get(label, f"C{k}")
+            color = COLORS.get(label, COLORS.get(label.removesuffix("-final"), f"C{k}"))   # -final: its algorithm's
             dots = np.array(list(s["per_seed"].values()))                  # (S,) seed means
             if dots.size > 1:
                 ax.bar(k, s["mean"], color=color, alpha=0.35, width=0.7)
@@ -171,9 +171,10 @@ def seed_strip(result: Mapping, summary: Mapping | None = None, panels: Sequence
             else:
                 ax.fill_between([k - 0.35, k + 0.35], s["boot_low"], s["boot_high"], color=color, alpha=0.3, lw=0)
                 ax.scatter([k], dots, s=40, marker="D", color=color, edgecolor="black", linewidth=0.5, zorder=4)
-        ax.set_xticks(range(len(labels)), [f"{lb}\n({stats[lb]['seeds']} seed{'s' * (stats[lb]['seeds'] > 1)})"
-                                           if stats[lb]["seeds"] > 1 else f"{lb}\n(1 run)" for lb in labels],
-                      fontsize=8)
+        names = [lb.replace("-final", "\nfinal") for lb in labels]       # long labels on two lines
+        ax.set_xticks(range(len(labels)), [f"{nm}\n({stats[lb]['seeds']} seed{'s' * (stats[lb]['seeds'] > 1)})"
+                                           if stats[lb]["seeds"] > 1 else f"{nm}\n(1 run)"
+                                           for lb, nm in zip(labels, names)], fontsize=8)
         ax.set_title(title, fontsize=10)
         ax.set_xlim(-0.6, len(labels) - 0.4)
         ax.grid(axis="y", alpha=0.3)

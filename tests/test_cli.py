@@ -44,3 +44,19 @@ def test_evaluate_groups_checkpoints_by_label(tmp_path):
     assert main(["evaluate", "--preset", "tiny", "--episodes", "1", "--out", str(out),
                  "--checkpoint", str(run / "policy.pt"), f"mine={run / 'policy.pt'}"]) == 0
     assert sorted(json.loads(out.read_text())["summary"]) == ["mine", "pa-qmix"]
+
+
+def test_demo_places_its_seed_among_the_shipped_seeds():
+    from pamerge.cli import _demo_among_shipped
+    from pamerge.pretrained import load_evaluation
+    from pamerge.seeds import eval_seeds
+
+    shipped = load_evaluation()
+    seeds = eval_seeds(10)
+    # a demo run that collided in 2 of the 10 scenarios: 0.2 per episode, set among the shipped
+    # seeds' policy.pt on the same 10 scenarios
+    rows = [{"seed": s, "collisions": int(k < 2)} for k, s in enumerate(seeds)]
+    text = _demo_among_shipped({"episodes": {"pa-qmix": rows}}, "small", 0)
+    n = len({r["source"] for r in shipped["episodes"]["pa-qmix-final"]})
+    assert "pa-qmix" in text and f"lowest of {n + 1}" in text and "0.2:" in text
+    assert "no shipped 'nowhere' results" in _demo_among_shipped({"episodes": {}}, "nowhere", 0)
