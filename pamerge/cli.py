@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from pamerge.algorithms import ALGOS
-from pamerge.config import BACKENDS, PRESETS, Preset, get_preset
+from pamerge.config import BACKENDS, COLLISION_CRITERIA, PRESETS, Preset, get_preset
 from pamerge.shipped import candidates, shipped_dir
 
 __all__ = ["main", "build_parser", "error_line", "apply_overrides", "OVERRIDE_SECTIONS"]
@@ -130,11 +130,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", nargs="+", default=[],
                    help="baselines to add: idm (SUMO's stock IDM, yields at the merge), idm-blind (IDM from the "
                         "front vehicle only, through the agents' interface: can crash), idm-fast (stock IDM "
-                        "with desired speed v_max), random. The table reports collisions under both criteria "
-                        "(collisions_overlap, collisions_mingap; see pamerge.evaluate)")
+                        "with desired speed v_max), random")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help="scenario to evaluate on (default: the first checkpoint's, else small)")
+    e.add_argument("--criteria", nargs="+", choices=COLLISION_CRITERIA, default=[],
+                   help="also report collisions_<criterion> exactly for these collision criteria: each one "
+                        "other than the preset's (overlap) runs the episodes again (sumo only), e.g. "
+                        "--criteria overlap mingap")
     e.add_argument("--backend", choices=BACKENDS, default="sumo")
     e.add_argument("--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)")
     e.add_argument("--out", type=Path, required=True, help="JSON file")
@@ -231,12 +234,15 @@ def _evaluate(a: argparse.Namespace) -> None:
         specs.append(PolicySpec(name))
     if not specs:
         raise ValueError("nothing to evaluate: give --checkpoint PATH and/or --policy idm idm-blind idm-fast random")
+    if a.causes and a.criteria:
+        raise ValueError(f"--criteria {' '.join(a.criteria)} does not combine with --causes: run them as two evaluations")
     if a.causes:
         from pamerge.collisions import evaluate_with_causes
 
         result = evaluate_with_causes(specs, preset or get_preset("small"), a.episodes, backend=a.backend)
     else:
-        result = evaluate(specs, preset or get_preset("small"), a.episodes, backend=a.backend, workers=a.workers)
+        result = evaluate(specs, preset or get_preset("small"), a.episodes, backend=a.backend, workers=a.workers,
+                          criteria=a.criteria)
     write_json(result, a.out)
     print(summary_table(result))
     if a.causes:

@@ -11,8 +11,9 @@ per process, so ``workers > 1`` evaluates in subprocesses. Each policy runs in t
 Collisions (:func:`run_scored_episode`): ``collisions`` follows ``ScenarioConfig.collision_criterion``
 (it ends the episode); ``collisions_overlap`` and ``collisions_mingap`` are the collisions of the first
 step with a collision under each criterion the simulator measured (0 if none). By default SUMO
-measures the configured criterion only (exact, :mod:`pamerge.sumo.simulator`); for the other, evaluate
-again with the other ``collision_criterion``. With ``SumoSimulator(single_criterion=False)`` SUMO
+measures the configured criterion only (exact, :mod:`pamerge.sumo.simulator`); ``evaluate(...,
+criteria=("overlap", "mingap"))`` (``pamerge evaluate --criteria overlap mingap``) runs every episode
+again under each other criterion and fills its column from that run, so both columns are exact. With ``SumoSimulator(single_criterion=False)`` SUMO
 reports both from one simulation by classifying its minGap reports; that is close but not exact (an
 overlap can be found one step late, see :mod:`pamerge.sumo.simulator`). With it:
 
@@ -33,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing as mp
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -42,7 +43,7 @@ import torch
 from tqdm.auto import tqdm
 
 from pamerge.checkpoint import atomic_write
-from pamerge.config import ACCELERATIONS, Preset, ScenarioConfig
+from pamerge.config import ACCELERATIONS, COLLISION_CRITERIA, Preset, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
@@ -198,15 +199,47 @@ def summarise(episodes: dict[str, list[dict]]) -> dict[str, dict[str, dict[str, 
 
 
 def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, backend: str = "sumo",
-             workers: int = 1, progress: bool = True) -> dict[str, Any]:
-    """Evaluate ``specs`` on ``episodes`` held-out seeds; returns ``{"config", "episodes", "summary"}``."""
+             workers: int = 1, progress: bool = True, criteria: Sequence[str] = ()) -> dict[str, Any]:
+    """Evaluate ``specs`` on ``episodes`` held-out seeds; returns ``{"config", "episodes", "summary"}``.
+
+    ``criteria``: collision criteria (:data:`pamerge.config.COLLISION_CRITERIA`) to report exactly as
+    ``collisions_<criterion>``. The episodes run under the preset's ``collision_criterion``; each other
+    criterion named runs them all again under it (SUMO only; twice the time) and its ``collisions``
+    fill that column, row by row. The other metrics stay the preset criterion's. (A random policy
+    draws on across episodes, so its rerun faces other, equally random, actions.)
+    """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes = {episodes!r} is invalid: must be an integer >= 1")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r} is invalid: must be an integer >= 1 (subprocesses)")
+    if isinstance(criteria, str):
+        criteria = (criteria,)
+    for c in criteria:
+        if c not in COLLISION_CRITERIA:
+            raise ValueError(f"criteria: {c!r} is not a collision criterion; choose from {list(COLLISION_CRITERIA)}")
+    others = [c for c in dict.fromkeys(criteria) if c != preset.scenario.collision_criterion]
+    if others and backend != "sumo":
+        raise ValueError(f"criteria {others} need backend 'sumo': highway-env detects overlaps only "
+                         f"(backend = {backend!r})")
     for spec in specs:            # fail early, in this process, on a bad name or checkpoint
         spec.build(scenario=preset.scenario)
     seeds = eval_seeds(episodes)
+    merged = _run_all(specs, preset, backend, seeds, workers, progress)
+    for c in others:
+        again = replace(preset, scenario=replace(preset.scenario, collision_criterion=c))
+        rerun = _run_all(specs, again, backend, seeds, workers, progress)
+        for key, rows in merged.items():
+            found = {(r["source"], r["seed"]): r["collisions"] for r in rerun[key]}
+            for r in rows:
+                r[f"collisions_{c}"] = found[(r["source"], r["seed"])]
+    return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
+                       "policies": [vars(s) for s in specs], "criteria": list(dict.fromkeys(criteria))},
+            "episodes": merged, "summary": summarise(merged)}
+
+
+def _run_all(specs: Sequence[PolicySpec], preset: Preset, backend: str, seeds: list[int], workers: int,
+             progress: bool) -> dict[str, list[dict]]:
+    """Every spec on every seed, in ``workers`` subprocesses (one if 1); rows sorted by seed per key."""
     jobs = [(list(specs), preset.to_dict(), backend, seeds[k::workers], progress and k == 0)
             for k in range(workers)]
     jobs = [j for j in jobs if j[3]]
@@ -225,9 +258,7 @@ def evaluate(specs: Sequence[PolicySpec], preset: Preset, episodes: int, *, back
             merged.setdefault(key, []).extend(rows)
     for rows in merged.values():
         rows.sort(key=lambda r: (r["seed"]))
-    return {"config": {"preset": preset.to_dict(), "backend": backend, "seeds": [seeds[0], seeds[-1]],
-                       "policies": [vars(s) for s in specs]},
-            "episodes": merged, "summary": summarise(merged)}
+    return merged
 
 
 def write_json(result: dict[str, Any], path: Path | str) -> None:

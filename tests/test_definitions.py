@@ -136,3 +136,27 @@ def test_cumulative_waiting_over_a_real_episode():
     assert m2["reward"] - m1["reward"] == pytest.approx(m2["r_waiting"] - m1["r_waiting"])
     assert {k: v for k, v in m1.items() if k not in ("reward", "r_waiting")} == \
            {k: v for k, v in m2.items() if k not in ("reward", "r_waiting")}
+
+
+def test_evaluate_criteria_fills_each_column_from_a_run_under_that_criterion():
+    """evaluate(criteria=...) is exact: collisions_mingap is what an evaluation under mingap reports."""
+    seeds = 12
+    both = evaluate([PolicySpec("idm-blind")], SMALL, seeds, progress=False, criteria=("overlap", "mingap"))
+    strict = evaluate([PolicySpec("idm-blind")],
+                      dataclasses.replace(SMALL, scenario=dataclasses.replace(SMALL.scenario, collision_criterion="mingap")),
+                      seeds, progress=False)
+    plain = evaluate([PolicySpec("idm-blind")], SMALL, seeds, progress=False)
+    rows, srows, prows = (r["episodes"]["idm-blind"] for r in (both, strict, plain))
+    assert [r["collisions_mingap"] for r in rows] == [r["collisions"] for r in srows]
+    assert [{k: v for k, v in r.items() if k != "collisions_mingap"} for r in rows] == prows
+    assert {"collisions_overlap", "collisions_mingap"} <= set(both["summary"]["idm-blind"])
+    assert both["config"]["criteria"] == ["overlap", "mingap"]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"criteria": ("Overlap",)}, r"'Overlap' is not a collision criterion; choose from \['overlap', 'mingap'\]"),
+    ({"criteria": ("mingap",), "backend": "highway"}, r"need backend 'sumo'"),
+])
+def test_evaluate_criteria_refuses_what_it_cannot_measure(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        evaluate([PolicySpec("idm")], SMALL, 2, progress=False, **kwargs)
