@@ -250,7 +250,9 @@ def seed_summary(result: Mapping[str, Any], metrics: Sequence[str] = SEED_METRIC
     "per_seed": {source: mean}}, "seeds": S, "scenarios": per-seed scenario count}}, "tests": {"A vs B":
     {metric: compare(...)}}, "method": ...}``. The reported interval (``ci95``, ``low``/``high``) is the
     t-interval over seed means; ``boot_low``/``boot_high`` is the hierarchical bootstrap (seeded).
-    ``compare_pairs`` whose labels are both present are tested.
+    ``compare_pairs`` whose labels are both present are tested, on the metrics both have. A metric
+    missing from some of a label's rows (``collisions_mingap`` of a label evaluated under one criterion,
+    or on highway-env) is left out for that label, as :func:`pamerge.evaluate.summarise` does.
     """
     episodes = result["episodes"]
     labels: dict[str, Any] = {}
@@ -259,6 +261,8 @@ def seed_summary(result: Mapping[str, Any], metrics: Sequence[str] = SEED_METRIC
             continue
         entry: dict[str, Any] = {}
         for m in metrics:
+            if any(m not in r for r in rows):
+                continue
             per_seed = seed_means(rows, m)
             groups: dict[str, list[float]] = {}
             for r in rows:
@@ -267,7 +271,9 @@ def seed_summary(result: Mapping[str, Any], metrics: Sequence[str] = SEED_METRIC
             stats["boot_low"], stats["boot_high"] = hierarchical_bootstrap(list(groups.values()), n_boot, seed)
             stats["per_seed"] = per_seed
             entry[m] = stats
-        counts = {s: 0 for s in entry[metrics[0]]["per_seed"]}
+        if not entry:
+            raise ValueError(f"label {label!r}: its rows hold none of the metrics {list(metrics)}")
+        counts = {s: 0 for s in next(iter(entry.values()))["per_seed"]}
         for r in rows:
             counts[str(r.get("source", ""))] += 1
         labels[label] = {**entry, "seeds": len(counts), "scenarios": min(counts.values())}
@@ -275,7 +281,8 @@ def seed_summary(result: Mapping[str, Any], metrics: Sequence[str] = SEED_METRIC
     for a, b in compare_pairs:
         if a in labels and b in labels:
             tests[f"{a} vs {b}"] = {m: compare(list(labels[a][m]["per_seed"].values()),
-                                               list(labels[b][m]["per_seed"].values()), seed=seed) for m in metrics}
+                                               list(labels[b][m]["per_seed"].values()), seed=seed)
+                                       for m in metrics if m in labels[a] and m in labels[b]}
     return {"labels": labels, "tests": tests,
             "method": "scenarios averaged within each training seed; mean and 95% t-interval over seed means "
                       f"(boot_low/boot_high: hierarchical bootstrap, {n_boot} replicates, seeds then scenarios, "

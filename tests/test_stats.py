@@ -157,3 +157,14 @@ def test_place_among_and_shipped_seed_values_put_a_new_seed_among_the_shipped_on
     assert shipped_seed_values(result, "pa-qmix-final", "collisions", [10, 11]) == {"a": 0.5, "b": 0.0}
     assert shipped_seed_values(result, "pa-qmix-final", "collisions", [10, 13]) == {}   # b lacks scenario 13
     assert shipped_seed_values(result, "vqmix-final", "collisions", [10]) == {}
+
+
+def test_seed_summary_leaves_out_a_metric_a_label_does_not_hold():
+    res = _result()
+    for r in res["episodes"]["pa-qmix"]:
+        r["collisions_mingap"] = r["collisions"] + 0.5
+    s = seed_summary(res, metrics=["collisions", "collisions_mingap"], n_boot=50)
+    assert "collisions_mingap" in s["labels"]["pa-qmix"] and "collisions_mingap" not in s["labels"]["vqmix"]
+    assert set(s["tests"]["pa-qmix vs vqmix"]) == {"collisions"}          # compared where both have it
+    with pytest.raises(ValueError, match="rows hold none of the metrics"):
+        seed_summary(res, metrics=["collisions_mingap"], n_boot=50)
