@@ -83,16 +83,23 @@ def seed_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def training_curves(runs: Mapping[str, Sequence[Path | str]], out: Path | str | None = None,
-                    window: int = 10) -> plt.Figure:
+                    window: int = 10, panels: Sequence[str] | None = None) -> plt.Figure:
     """Fig. 2 over seeds: ``{label: [run folders (one per seed)]}`` -> reward, velocity, collisions, fuel.
 
     Top row: training episodes (trailing mean over ``window``); bottom row, where the runs have a
     ``validation.csv``: the validation checks. Every seed's curve is drawn thin, the mean over seeds
-    bold with its 95% confidence band (t-interval over seeds).
+    bold with its 95% confidence band (t-interval over seeds). ``panels``: the metrics to draw, a
+    subset of ``reward``, ``mean_speed``, ``collisions``, ``fuel_g`` (default: all four).
     """
+    known = dict(TRAIN_PANELS)
+    if panels is not None:
+        bad = [k for k in panels if k not in known]
+        if bad or not panels:
+            raise ValueError(f"panels = {list(panels)!r} is invalid: choose among {list(known)}")
+    chosen = [(k, known[k]) for k in panels] if panels is not None else list(TRAIN_PANELS)
     with_val = any(read_validation(f) is not None for fs in runs.values() for f in fs)
     n_rows = 2 if with_val else 1
-    fig, axes = plt.subplots(n_rows, len(TRAIN_PANELS), figsize=(4.2 * len(TRAIN_PANELS), 3.0 * n_rows),
+    fig, axes = plt.subplots(n_rows, len(chosen), figsize=(4.2 * len(chosen), 3.0 * n_rows),
                              constrained_layout=True, squeeze=False)
     for label, folders in runs.items():
         color = COLORS.get(label)
@@ -102,7 +109,7 @@ def training_curves(runs: Mapping[str, Sequence[Path | str]], out: Path | str | 
                 continue
             n = min(len(d["episode"]) for d in data)
             x = data[0]["episode"][:n] + (1 if row == 0 else 0)   # episodes done
-            for ax, (key, title) in zip(axes[row], TRAIN_PANELS):
+            for ax, (key, title) in zip(axes[row], chosen):
                 curves = np.stack([smooth(d[key][:n], window) if row == 0 else d[key][:n] for d in data])  # (S, E)
                 for c in curves:
                     ax.plot(x, c, color=color, lw=0.6, alpha=0.35)

@@ -76,6 +76,10 @@ def test_figures_and_table(policy_file, tmp_path):
     for stem in ("eval", "curves"):
         assert (tmp_path / f"{stem}.png").stat().st_size > 1000
         assert (tmp_path / f"{stem}.svg").read_text().startswith("<?xml")
+    two = training_curves({"pa-qmix": [policy_file.parent]}, panels=["reward", "collisions"])
+    assert [ax.get_title() for ax in two.axes[:2]] == ["training: reward per episode", "training: collisions per episode"]
+    with pytest.raises(ValueError, match=r"panels = \['speed'\] is invalid: choose among \['reward', 'mean_speed'"):
+        training_curves({"pa-qmix": [policy_file.parent]}, panels=["speed"])
     table = summary_table(res)
     assert table.splitlines()[0].startswith("| policy | n | checkpoints | reward")
     assert "| idm | 2 |" in table
