@@ -1,0 +1,22 @@
+"""The training benchmark runs the real pieces and says which episodes it timed (no timing is asserted)."""
+
+import pytest
+
+from pamerge.cli import main
+from pamerge.pretrained import run_dirs
+
+
+def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
+    policy = run_dirs("pa-qmix")[3] / "best.pt"
+    assert main(["bench", "training", "--preset", "small", "--steps", "40", "--updates", "2", "--policy", str(policy)]) == 0
+    out = capsys.readouterr().out
+    assert f"trained utility network from {policy}, epsilon 0.05" in out
+    for part in ("environment (SUMO + states)", "inference (utility network)", "replay sampling", "gradient updates",
+                 "validation (greedy episodes)", "projected wall time, 80 episodes (min)"):
+        assert part in out, part
+
+
+def test_training_benchmark_refuses_a_policy_of_another_algorithm(capsys):
+    policy = run_dirs("pa-qmix")[0] / "best.pt"
+    with pytest.raises(SystemExit, match="is a pa-qmix policy; this benchmark times --algo vqmix"):
+        main(["bench", "training", "--preset", "small", "--algo", "vqmix", "--steps", "10", "--policy", str(policy)])
