@@ -168,3 +168,27 @@ def test_neighbour_masks_come_from_the_transition():
         assert np.array_equal(masks["opposite"], state.acting & (state.opposite != NONE))
     finally:
         env.close()
+
+
+def test_the_shipped_attention_experiments_hold_three_small_seeds_per_option():
+    """attention_experiments.json is rebuilt from the shipped runs by experiment_table, seed for seed."""
+    import json
+
+    from pamerge.analysis import experiment_table
+    from pamerge.pretrained import PRETRAINED_DIR
+
+    shipped = json.loads((PRETRAINED_DIR / "small" / "attention_experiments.json").read_text())
+    variants = shipped["variants"]
+    assert set(variants) == {"absolute/row", "relative/row", "absolute/window", "absolute/row+pe"}
+    for name, v in variants.items():
+        assert len(v["seeds"]) >= 3 and v["algo"] == "pa-qmix", name
+        for row in v["seeds"].values():
+            assert row["eval_episodes"] == shipped["held_out"]["scenarios"] == 100
+            assert (PRETRAINED_DIR / row["run"] / "config.json").is_file()
+    runs = {name: [PRETRAINED_DIR / r["run"] for r in v["seeds"].values()] for name, v in variants.items()}
+    again = experiment_table(runs)                       # the entropies again, from the shipped metrics.csv
+    for name, v in again["variants"].items():
+        assert v["preset"] == "small" and v["model"] == variants[name]["model"]
+        for seed, row in v["seeds"].items():
+            for col in ("attention_entropy_front", "attention_entropy_opposite"):
+                assert row[col] == pytest.approx(variants[name]["seeds"][seed][col])
