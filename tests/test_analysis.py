@@ -188,7 +188,7 @@ def test_the_shipped_attention_experiments_hold_three_small_seeds_per_option():
     runs = {name: [PRETRAINED_DIR / r["run"] for r in v["seeds"].values()] for name, v in variants.items()}
     again = experiment_table(runs)                       # the entropies again, from the shipped metrics.csv
     for name, v in again["variants"].items():
-        assert v["preset"] == "small" and v["model"] == variants[name]["model"]
+        assert v["preset"].startswith("small") and v["model"] == variants[name]["model"]   # small, or small+<--set>
         for seed, row in v["seeds"].items():
             for col in ("attention_entropy_front", "attention_entropy_opposite"):
                 assert row[col] == pytest.approx(variants[name]["seeds"][seed][col])
