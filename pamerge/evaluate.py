@@ -13,9 +13,10 @@ Collisions (:func:`run_scored_episode`): ``collisions`` follows ``ScenarioConfig
 step with a collision under each criterion the simulator measured (0 if none). By default SUMO
 measures the configured criterion only (exact, :mod:`pamerge.sumo.simulator`); ``evaluate(...,
 criteria=("overlap", "mingap"))`` (``pamerge evaluate --criteria overlap mingap``) runs every episode
-again under each other criterion and fills its column from that run, so both columns are exact. With ``SumoSimulator(single_criterion=False)`` SUMO
-reports both from one simulation by classifying its minGap reports; that is close but not exact (an
-overlap can be found one step late, see :mod:`pamerge.sumo.simulator`). With it:
+again under each other criterion and fills its column from that run, so both columns are exact.
+With ``SumoSimulator(single_criterion=False)`` SUMO reports both from one simulation by classifying
+its minGap reports; that is close but not exact (an overlap can be found one step late, see
+:mod:`pamerge.sumo.simulator`). With it:
 
 * under the default ``"overlap"`` criterion, ``collisions_mingap`` is what an evaluation
   with ``collision_criterion="mingap"`` reports as ``collisions``: every minGap violation comes no

@@ -109,6 +109,8 @@ def test_recording_holds_road_vehicles_attention_q_and_rewards_over_every_step(l
     steps, total = read_scalars(out, "/reward/total")
     assert np.array_equal(steps, np.arange(1, k + 1)) and np.allclose(total, plain["rewards"])
     assert np.isclose(summary.reward, plain["rewards"].sum(), rtol=1e-6)
+    assert summary.trace is not None and summary.trace.steps == k    # the episode itself, for analysis
+    assert np.isclose(summary.trace.reward.sum(), summary.reward)
     assert RrdReader(out).blueprints(), "the layout travels in the file"
 
 

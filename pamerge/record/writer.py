@@ -54,6 +54,9 @@ class RecordingSummary:
     bytes: int
     blueprint: rrb.Blueprint | None = field(default=None, repr=False, compare=False)
     """The layout stored in the file (for :func:`show`)."""
+    trace: EpisodeTrace | None = field(default=None, repr=False, compare=False)
+    """The episode the file was written from (its attention, Q-values, ...), for analysis without
+    running the episode again."""
 
     def describe(self) -> str:
         """One line for the command line."""
@@ -332,7 +335,7 @@ def _write(out: Path, traces: Mapping[str, EpisodeTrace], focus_agent: str | Non
 def _summary(out: Path, trace: EpisodeTrace, focus: str | None, blueprint: rrb.Blueprint) -> RecordingSummary:
     return RecordingSummary(out, trace.policy, trace.seed, trace.steps, len(trace.vehicles),
                             int(trace.metrics.get("collisions", 0)), float(trace.reward.sum()),
-                            focus if trace.q is not None else None, out.stat().st_size, blueprint)
+                            focus if trace.q is not None else None, out.stat().st_size, blueprint, trace)
 
 def record_episode(policy: Policy, env: MergeEnv, seed: int, out: Path | str, *,
                    focus_agent: str | None = None) -> RecordingSummary:
