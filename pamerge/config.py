@@ -429,8 +429,13 @@ PRESETS: dict[str, Preset] = {
                           checkpoint_every=10, reward_scale=0.01, double_q=True, validate_every=5,
                           validation_episodes=5),
     ),
-    # The paper: Tables I-III.
-    "paper": Preset(name="paper"),
+    # The paper: Tables I-III as they are, and three choices the paper leaves open, set for 2 cores:
+    # rewards x0.01 in the loss and double-Q targets (the small preset's stabilisers: the plain target's
+    # Q ~ 1500 diverged); one update of 256 per 32 env steps, the replay ratio (8 samples per
+    # transition) of DQN's one update of 32 per 4 steps -- one per 4 steps would be 250k updates, ~4 h
+    # on 2 cores; validation every 20 episodes. README, "Presets" and "Performance", has the measurements.
+    "paper": Preset(name="paper", train=TrainConfig(update_every=32, reward_scale=0.01, double_q=True,
+                                                    validate_every=20)),
 }
 
 
