@@ -16,6 +16,10 @@ a quarter of the steps of a trained run), so timing it projects a run far shorte
 algorithm and model sizes: the network is per agent, so a ``small``-preset policy also drives the
 ``paper`` scenario) and ``--eps 0.05`` (the floor of every preset) makes the timed episodes those of the
 late, dominant part of training. The printout says which episodes were timed.
+
+It also projects ``pamerge train --parallel`` (:mod:`pamerge.parallel`): acting and validation in one
+process, the updates in the other, overlapped, so a run takes ``episodes x max(acting, learning)`` per
+episode (the transfers between the processes, a few ms per episode, are left out).
 """
 
 from __future__ import annotations
@@ -125,6 +129,11 @@ def main(argv: list[str] | None = None) -> None:
               "replay sampling": sample_s / a.updates * n_updates,
               "gradient updates": upd_only_s / a.updates * n_updates,
               "validation (greedy episodes)": validation}
+    # --parallel (pamerge.parallel): acting and validation in one process, sampling + updates in the
+    # other, overlapped episode by episode, so the slower side sets the pace.
+    acting_ep = ep_len / env_rate + validation / tc.episodes
+    learning_ep = (ep_len / tc.update_every) / upd_rate
+    parallel_total = tc.episodes * max(acting_ep, learning_ep)
     peak = peak_rss_mib()
     timed = (f"trained utility network from {a.policy}, epsilon {eps:g}" if a.policy
              else f"untrained network, epsilon {eps:g}: episodes end early, so this UNDERSTATES a real run")
@@ -140,6 +149,9 @@ def main(argv: list[str] | None = None) -> None:
           f"(incl. validation)")
     for name, sec in shares.items():
         print(f"  {name:40s} {sec / total:10.0%}")
+    print(f"{'projected wall time, --parallel (min)':42s} {parallel_total / 60:10.1f}   "
+          f"({'acting' if acting_ep >= learning_ep else 'learning'} sets the pace: acting {acting_ep:.1f} s, "
+          f"learning {learning_ep:.1f} s per episode)")
     print(f"{'replay bytes per transition':42s} {replay.bytes_per_transition():10.0f}   "
           f"({replay.bytes_per_transition() * tc.buffer_size / 1e9:.2f} GB at capacity {tc.buffer_size:,})")
     print(f"{'peak RSS (MiB)':42s} {peak:10.0f}")

@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--parallel", action="store_true",
+                   help="act in this process and learn in a second one (both cores; the fixed schedule of "
+                        "pamerge.parallel: another run than the sequential one, as reproducible)")
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="change one preset field, e.g. model.history_features=relative (repeatable; sections: "
                         + ", ".join(OVERRIDE_SECTIONS) + ")")
@@ -186,12 +189,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _recorded(out: Path) -> dict:
+    """``out/config.json`` as a dict ({} if there is none or it cannot be read)."""
+    try:
+        data = json.loads((out / "config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
 def _resume_mismatch(preset: Preset, out: Path) -> str | None:
     """For ``--resume``: the ``--set`` options that would rebuild the preset recorded in ``out/config.json``
     (None if it matches, or there is no readable record: then train's own check speaks)."""
-    try:
-        recorded = json.loads((out / "config.json").read_text())["preset"]
-    except (OSError, ValueError, KeyError, TypeError):
+    recorded = _recorded(out).get("preset")
+    if not isinstance(recorded, dict):
         return None
     built = json.loads(json.dumps(preset.to_dict()))  # tuples -> lists, as in the file
     diff = [f"{section}.{name}={','.join(map(str, v)) if isinstance(v, list) else v}"
@@ -209,8 +220,12 @@ def _train(a: argparse.Namespace) -> None:
         if need:
             raise ValueError(f"--resume: the run in {a.out} was trained with a different {a.preset!r} preset; "
                              f"resume with the same options: {need}")
+        schedule = _recorded(a.out).get("schedule", "sequential")
+        if (schedule == "parallel") != a.parallel:
+            raise ValueError(f"--resume: the run in {a.out} was trained {'with' if a.parallel is False else 'without'}"
+                             f" --parallel; resume it {'with' if a.parallel is False else 'without'} --parallel")
     out = train(preset, a.algo, a.seed, a.out, backend=a.backend, resume=a.resume,
-                episodes=a.episodes, progress=not a.no_progress)
+                episodes=a.episodes, progress=not a.no_progress, parallel=a.parallel)
     print(f"run written to {out} (metrics.csv, checkpoint.pt, policy.pt)")
 
 

@@ -101,6 +101,28 @@ class ReplayBuffer:
         """Attach to record ``index`` the joint action taken from it and what followed."""
         self.actions[index], self.reward[index], self.done[index] = actions, reward, done
 
+    def records(self) -> dict[str, np.ndarray]:
+        """The records held, oldest first, as arrays (the fields and ``has_next``): what :meth:`extend`
+        appends to another buffer. Two-process training (:mod:`pamerge.parallel`) sends each episode's
+        records this way from the acting process to the learning one."""
+        order = (self.pos - self.size + np.arange(self.size)) % self.capacity
+        return {"has_next": self._has_next[order], **{k: getattr(self, k)[order] for k in self.FIELDS}}
+
+    def extend(self, records: dict[str, np.ndarray]) -> None:
+        """Append ``records`` (from :meth:`records` of a buffer holding whole episodes, none of them
+        already here) as :meth:`add` would have written them one by one."""
+        m = len(records["episode"])
+        if m > self.capacity:
+            raise ValueError(f"{m} records do not fit a buffer of capacity {self.capacity}")
+        if m == 0:
+            return
+        idx = (self.pos + np.arange(m)) % self.capacity
+        for k in self.FIELDS:
+            getattr(self, k)[idx] = records[k]
+        self._has_next[idx] = records["has_next"]
+        self.pos = int((self.pos + m) % self.capacity)
+        self.size = min(self.size + m, self.capacity)
+
     # -- reading -----------------------------------------------------------------------------------
     @property
     def n_transitions(self) -> int:

@@ -86,11 +86,13 @@ def _load_replay(path: Path) -> ReplayBuffer:
 
 
 def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str = "sumo", resume: bool = False,
-          episodes: int | None = None, progress: bool = True) -> Path:
+          episodes: int | None = None, progress: bool = True, parallel: bool = False) -> Path:
     """Train and return the run folder. ``episodes`` overrides ``preset.train.episodes`` (total, not extra).
 
     ``resume=True`` continues the run in ``out`` from its last checkpoint: the continuation is the one an
     uninterrupted run would have produced. Raises :class:`TrainingDiverged` on a NaN loss.
+    ``parallel=True`` acts in this process and learns in a second one, on the fixed schedule of
+    :mod:`pamerge.parallel` (another run than the sequential one of the same seed, as reproducible).
     """
     algorithm = get_algorithm(algo)
     seed = check_seed(seed)
@@ -101,6 +103,12 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         raise ValueError(f"episodes = {total} is invalid: must be >= 1")
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not at the first checkpoint
         check_writable_dir(out)
+    ckpt_path = out / "checkpoint.pt"
+    if not resume and ckpt_path.exists():
+        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose a new --out")
+    if parallel:
+        from pamerge.parallel import train_parallel
+        return train_parallel(preset, algo, seed, out, backend=backend, resume=resume, total=total, progress=progress)
 
     # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
     torch.manual_seed(seed)
@@ -108,7 +116,6 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     learner = QMixLearner(sc, preset.model, tc, attention=algorithm.attention)
     replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
     start, total_steps, rows, val_rows, best, elapsed = 0, 0, [], [], None, 0.0
-    ckpt_path = out / "checkpoint.pt"
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
     if resume:
         ck = load_checkpoint(ckpt_path)
@@ -128,8 +135,6 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
         best = ck.get("best")
         elapsed = float(rows[-1]["wall_time"]) if rows else 0.0
     else:
-        if ckpt_path.exists():
-            raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose a new --out")
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
     env = MergeEnv(sc, preset.reward, backend, seed=seed)

@@ -12,7 +12,8 @@ def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
     out = capsys.readouterr().out
     assert f"trained utility network from {policy}, epsilon 0.05" in out
     for part in ("environment (SUMO + states)", "inference (utility network)", "replay sampling", "gradient updates",
-                 "validation (greedy episodes)", "projected wall time, 80 episodes (min)"):
+                 "validation (greedy episodes)", "projected wall time, 80 episodes (min)",
+                 "projected wall time, --parallel (min)"):
         assert part in out, part
 
 

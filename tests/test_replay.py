@@ -121,3 +121,23 @@ def test_slots_of_200_vehicles_do_not_wrap():
     idx = np.array([k for k, _ in seen])
     assert buf.nbr[idx, 151, 0].max() == 150                # veh151 followed veh150: a slot past int8's range
     np.testing.assert_array_equal(buf.observations(idx), np.stack([o for _, o in seen]))
+
+
+def test_extend_with_an_episodes_records_is_adding_them_one_by_one():
+    sc = PRESETS["tiny"].scenario
+    one, blocks = ReplayBuffer(300, sc.n_vehicles, sc.window), ReplayBuffer(300, sc.n_vehicles, sc.window)
+    env = MergeEnv(sc, seed=0)
+    try:
+        for ep in range(3):                       # 3 episodes into a ring of 300: it wraps
+            local, j, k = ReplayBuffer(sc.max_steps + 2, sc.n_vehicles, sc.window), -1, -1
+            for step in rollout(env, RandomPolicy(ep), ep):
+                j = one.add_step(ep, step, j)
+                k = local.add_step(ep, step, k)
+            blocks.extend(local.records())
+    finally:
+        env.close()
+    assert (one.pos, one.size, one.n_transitions) == (blocks.pos, blocks.size, blocks.n_transitions)
+    for name in ReplayBuffer.FIELDS:
+        assert np.array_equal(getattr(one, name), getattr(blocks, name)), name
+    idx = np.arange(one.size)
+    assert np.array_equal(one.observations(idx), blocks.observations(idx))
