@@ -112,7 +112,7 @@ class QMixLearner:
         self.params = [*self.agent.parameters(), *self.mixer.parameters()]
         self.optimizer = torch.optim.AdamW(self.params, lr=train.lr, weight_decay=train.weight_decay)
 
-    @torch.no_grad()
+    @torch.inference_mode()   # the kernels of no_grad, less bookkeeping per op: the same numbers, faster
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``)."""
         return self.agent(torch.from_numpy(obs)).numpy()
