@@ -110,7 +110,9 @@ class QMixLearner:
         self.target_agent = copy.deepcopy(self.agent).requires_grad_(False)
         self.target_mixer = copy.deepcopy(self.mixer).requires_grad_(False)
         self.params = [*self.agent.parameters(), *self.mixer.parameters()]
-        self.optimizer = torch.optim.AdamW(self.params, lr=train.lr, weight_decay=train.weight_decay)
+        # foreach: AdamW's multi-tensor step, the same arithmetic as the per-parameter loop (bit for bit, checked
+        # in tests/test_qmix.py) in fewer, larger ops; torch picks it by default on GPUs only.
+        self.optimizer = torch.optim.AdamW(self.params, lr=train.lr, weight_decay=train.weight_decay, foreach=True)
 
     @torch.inference_mode()   # the kernels of no_grad, less bookkeeping per op: the same numbers, faster
     def q_values(self, obs: np.ndarray) -> np.ndarray:

@@ -115,6 +115,18 @@ def test_update_lowers_the_loss_and_targets_follow_on_copy():
     assert torch.equal(learner.agent.q_head[0].weight, learner.target_agent.q_head[0].weight)
 
 
+def test_multi_tensor_adamw_step_is_the_per_parameter_loop_bit_for_bit():
+    # QMixLearner uses AdamW(foreach=True) for speed; it must give the per-parameter loop's numbers exactly,
+    # or every run's seed would mean another run than before.
+    fast, loop = _learner(), _learner()
+    loop.optimizer = torch.optim.AdamW(loop.params, lr=1e-3, weight_decay=0.01, foreach=False)
+    assert fast.optimizer.defaults["foreach"] is True
+    for seed in range(12):
+        batch = _batch(fast, seed)
+        assert fast.update(batch) == loop.update(batch)
+    assert all(torch.equal(a, b) for a, b in zip(fast.params, loop.params))
+
+
 def test_state_dict_round_trip_and_mismatch_error():
     a, b = _learner(0), _learner(1)
     b.load_state_dict(a.state_dict())
