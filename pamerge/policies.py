@@ -80,7 +80,7 @@ class QMIXPolicy(_SameScenario):
         if state.obs.shape[-1] != obs_dim_for(self.agent.window):
             raise ValueError(f"the policy was trained with w = {self.agent.window} (information states of "
                              f"{obs_dim_for(self.agent.window)} numbers) but the env gives {state.obs.shape[-1]}")
-        self.last_q = self.agent(torch.from_numpy(state.obs)).numpy()   # (N, A)
+        self.last_q = self.agent.decide(torch.from_numpy(state.obs)).numpy()   # (N, A), = agent(obs) bit for bit
         return np.where(state.acting, self.last_q.argmax(-1), -1)
 
 

@@ -114,10 +114,10 @@ class QMixLearner:
         # in tests/test_qmix.py) in fewer, larger ops; torch picks it by default on GPUs only.
         self.optimizer = torch.optim.AdamW(self.params, lr=train.lr, weight_decay=train.weight_decay, foreach=True)
 
-    @torch.inference_mode()   # the kernels of no_grad, less bookkeeping per op: the same numbers, faster
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``)."""
-        return self.agent(torch.from_numpy(obs)).numpy()
+        """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``), through
+        :meth:`AgentQNetwork.decide <pamerge.nn.AgentQNetwork.decide>`: the forward's numbers, faster."""
+        return self.agent.decide(torch.from_numpy(obs)).numpy()
 
     def set_lr(self, lr: float) -> None:
         """Use learning rate ``lr`` (1/step) from the next update on."""

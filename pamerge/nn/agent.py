@@ -25,6 +25,9 @@ all-zero, as they are in ``S_i``. The own state still reaches the Q-head unchang
 
 from __future__ import annotations
 
+import warnings
+import weakref
+
 import torch
 from torch import Tensor, nn
 
@@ -32,6 +35,24 @@ from pamerge.config import HISTORY_FEATURES, N_FEATURES, ModelConfig, obs_dim_fo
 from pamerge.nn.attention import PartialAttentionEncoder
 
 __all__ = ["obs_dim_for", "split_information_state", "relative_histories", "AgentQNetwork"]
+
+# Traces of AgentQNetwork.decide, per network and input shape. Kept outside the modules so that copying or
+# pickling a network never meets a TorchScript object.
+_TRACES: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionary()
+
+
+class _WithAttention(nn.Module):
+    """``obs -> (Q, attention_front, attention_opposite)``: what a trace of one decision returns."""
+
+    def __init__(self, net: "AgentQNetwork") -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        q = self.net(obs)
+        attention = self.net.last_attention
+        assert attention is not None
+        return q, attention["front"], attention["opposite"]
 
 
 def split_information_state(obs: Tensor, window: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -134,3 +155,36 @@ class AgentQNetwork(nn.Module):
     def forward(self, obs: Tensor) -> Tensor:
         """Action values ``(..., obs_dim) -> (..., n_actions)``, e.g. ``(B, N, 84) -> (B, N, 9)``."""
         return self.q_head(self.embed(obs))
+
+    @torch.inference_mode()
+    def decide(self, obs: Tensor) -> Tensor:
+        """:meth:`forward` for acting (no gradient), the same numbers bit for bit, about 1.5x faster.
+
+        One decision of ``N`` agents is ~80 small ops, so Python's per-op cost dominates it. The first
+        call for a shape records a TorchScript trace of this network (the parameters are shared, so later
+        weight updates are seen); later calls run the recorded aten ops without Python. CPU fusion is off
+        in TorchScript by default, so the kernels are :meth:`forward`'s and so are the numbers
+        (``tests/test_agent_network.py``). Falls back to :meth:`forward` where tracing is unavailable.
+        Fills :attr:`last_attention` as :meth:`forward` does.
+        """
+        traces = _TRACES.setdefault(self, {})
+        key = (tuple(obs.shape), obs.dtype)
+        if key not in traces:
+            traces[key] = None
+            try:
+                with warnings.catch_warnings():   # torch.jit.trace is deprecated, and warns on our shape checks
+                    warnings.simplefilter("ignore")
+                    traces[key] = torch.jit.trace(_WithAttention(self) if self.attention else self, obs,
+                                                  check_trace=False)
+            except Exception:  # noqa: BLE001 - any failure to trace means: run eagerly
+                traces[key] = None
+        traced = traces[key]
+        if traced is None:
+            return self(obs)
+        if not self.attention:
+            return traced(obs)
+        q, a_f, a_o = traced(obs)
+        lead = obs.shape[:-1]
+        self._last_attention = {"front": a_f.reshape(*lead, *a_f.shape[-3:]),
+                                "opposite": a_o.reshape(*lead, *a_o.shape[-3:])}
+        return q
