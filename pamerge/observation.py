@@ -57,22 +57,22 @@ def neighbours(snap: Snapshot, merge_x: float) -> tuple[np.ndarray, np.ndarray]:
     ``merge_x`` is the merge point's path coordinate (``ScenarioConfig.merge_position``).
     Entries of absent slots are :data:`NONE`.
     """
-    p, s, road, lane = snap.present, snap.s, snap.road, snap.lane
-    n = len(s)
+    s, road, lane = snap.s, snap.road, snap.lane
+    # An absent slot's s is NaN here: every comparison with NaN is False, so no test below can pass for
+    # a pair with an absent vehicle; nor for i = j, where s_j - s_i = 0 is neither ahead nor another road.
+    s_in = np.where(snap.present, s, np.nan)                        # (N,) m
+    ds = s_in[None, :] - s_in[:, None]                              # (N, N) s_j - s_i, m (NaN: absent)
     past = s >= merge_x                                             # (N,) past the merge point
-    pair = p[:, None] & p[None, :]                                  # (N, N) i, j both present
-    pair[np.diag_indices(n)] = False                                # ... and i != j
-    ds = s[None, :] - s[:, None]                                    # (N, N) s_j - s_i, m
     # j is ahead on i's path: same lane stream, further along, and on the same road unless j has merged.
-    ahead = pair & (lane[:, None] == lane[None, :]) & (ds > 0) & (past[None, :] | (road[None, :] == road[:, None]))
+    ahead = (ds > 0) & (lane[:, None] == lane[None, :]) & (past[None, :] | (road[None, :] == road[:, None]))
     gap = np.where(ahead, ds, np.inf)                               # (N, N) m
-    front = np.where(ahead.any(axis=1), gap.argmin(axis=1), NONE)
+    front = np.where(np.logical_or.reduce(ahead, axis=1), gap.argmin(axis=1), NONE)
     # Opposite: both before the merge point on the two merging streams (lane 0 / merge road), other road.
-    merging = p & ~past & (lane == 0)
+    merging = (s_in < merge_x) & (lane == 0)                        # (N,) present (s not NaN), not past
     opp = merging[:, None] & merging[None, :] & (road[:, None] != road[None, :])
     diff = np.where(opp, np.abs(ds), np.inf)                        # |d_j - d_i|, d = distance to merge
-    opposite = np.where(opp.any(axis=1), diff.argmin(axis=1), NONE)  # ties -> lowest slot
-    return front.astype(np.int64), opposite.astype(np.int64)
+    opposite = np.where(np.logical_or.reduce(opp, axis=1), diff.argmin(axis=1), NONE)  # ties -> lowest slot
+    return front.astype(np.int64, copy=False), opposite.astype(np.int64, copy=False)
 
 
 def information_states(kin: np.ndarray, front: np.ndarray, opposite: np.ndarray) -> np.ndarray:
@@ -84,6 +84,11 @@ def information_states(kin: np.ndarray, front: np.ndarray, opposite: np.ndarray)
     a slot whose vehicle is absent (zero newest row, no neighbours) gets an all-zero row.
     """
     *lead, n, t, f = kin.shape
+    if not lead:  # one time step (the env, every step): the same rows, gathered without a batch axis
+        flat = kin.reshape(n, t * f)                                            # (N, T*F)
+        rows = np.concatenate([flat, np.zeros((1, t * f), flat.dtype)])         # (N + 1, T*F), row N = 0
+        # own state S̄_i(t), vec(F_i(t)), vec(O_i(t)); the float32 cast is the one assignment would make
+        return np.concatenate([flat[:, -f:], rows[front], rows[opposite]], axis=1, dtype=np.float32)
     b = int(np.prod(lead, dtype=np.int64))
     flat = kin.reshape(b, n, t * f)                                             # (B, N, T*F)
     # One extra all-zero row at index N, which index NONE (= -1) picks: "no vehicle" needs no branch.
