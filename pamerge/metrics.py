@@ -11,6 +11,9 @@ from pamerge.sim import ROAD_HIGHWAY, ROAD_RAMP, Snapshot
 
 __all__ = ["EpisodeMetrics", "METRIC_NAMES"]
 
+_sum = np.add.reduce                    # 1-D sums exactly as ndarray.sum computes them
+_count = np.count_nonzero
+
 METRIC_NAMES: tuple[str, ...] = ("reward", *(f"r_{t}" for t in TERMS), "mean_speed", "mean_speed_highway",
                                  "mean_speed_ramp", "fuel_g", "collisions", "arrivals", "waiting_time", "steps")
 """Keys of :meth:`EpisodeMetrics.as_dict`, in order (the columns of ``metrics.csv``)."""
@@ -34,17 +37,19 @@ class EpisodeMetrics:
 
     def add(self, snap: Snapshot, terms: dict[str, float], reward: float) -> None:
         """Accumulate one step."""
-        p = snap.present
+        p, v, road = snap.present, snap.v, snap.road
         self.reward += reward
         for k in TERMS:
             self.terms[k] += terms[k]
-        for k, mask in enumerate((p, p & (snap.road == ROAD_HIGHWAY), p & (snap.road == ROAD_RAMP))):
-            self._speed_sum[k] += snap.v[mask].sum()
-            self._speed_n[k] += np.count_nonzero(mask)
-        self.fuel_mg += float(snap.fuel[p].sum()) * self.step_length
+        highway, ramp = p & (road == ROAD_HIGHWAY), p & (road == ROAD_RAMP)          # (N,) masks
+        # np.add.reduce is the reduction ndarray.sum runs (same order, same bits), without its wrapper;
+        # the three running totals are updated elementwise, as three separate additions would be.
+        self._speed_sum += (_sum(v[p]), _sum(v[highway]), _sum(v[ramp]))
+        self._speed_n += (_count(p), _count(highway), _count(ramp))
+        self.fuel_mg += float(_sum(snap.fuel[p])) * self.step_length
         self.collisions += snap.n_collisions
-        self.arrivals += int(np.count_nonzero(snap.arrived))
-        self.waiting_time += self.step_length * int(np.count_nonzero(p & (snap.v < self.v_min)))
+        self.arrivals += int(_count(snap.arrived))
+        self.waiting_time += self.step_length * int(_count(p & (v < self.v_min)))
         self.steps += 1
 
     def as_dict(self) -> dict[str, float]:

@@ -37,8 +37,14 @@ TERMS: tuple[str, ...] = ("collision", "flow_highway", "flow_merging", "waiting"
 """The names of the 8 terms, in the order of the paper's coefficients c1..c8."""
 
 
+def _sum(values: np.ndarray) -> np.float64:
+    """The sum of a 1-D array: the reduction ``np.sum`` runs (same order, same bits), without its wrapper."""
+    return np.add.reduce(values)
+
+
 def _mean(values: np.ndarray) -> float:
-    return float(values.mean()) if values.size else 0.0
+    # ndarray.mean divides the same sum by the count
+    return float(_sum(values) / values.size) if values.size else 0.0
 
 
 def waiting_time(snap: Snapshot, cfg: ScenarioConfig) -> float:
@@ -54,19 +60,18 @@ def reward_terms(snap: Snapshot, agents: np.ndarray, cfg: ScenarioConfig, w: Rew
     running total); only the ``"cumulative"`` waiting reading uses it. Vehicles that arrived during
     the step count in ``goal`` only; absent slots count nowhere.
     """
-    p = snap.present
-    mine = p & agents
-    v = snap.v
+    p, v, road = snap.present, snap.v, snap.road
+    mine = p & agents                                          # (N,) driven vehicles in the network
     waiting = waiting_time(snap, cfg) + (waited if w.waiting_reading == "cumulative" else 0.0)
     return {
         "collision": -w.collision * snap.n_collisions,
-        "flow_highway": w.flow_highway * _mean(v[p & (snap.road == ROAD_HIGHWAY)]),
-        "flow_merging": w.flow_merging * _mean(v[p & (snap.road == ROAD_RAMP)]),
+        "flow_highway": w.flow_highway * _mean(v[p & (road == ROAD_HIGHWAY)]),
+        "flow_merging": w.flow_merging * _mean(v[p & (road == ROAD_RAMP)]),
         "waiting": -w.waiting * waiting,
         "goal": w.goal * int(np.count_nonzero(snap.arrived)),
-        "velocity": -w.velocity * float(np.sum(np.abs(v[mine] - cfg.v_desired)) / cfg.v_desired),
-        "efficiency": -w.efficiency * float(np.sum(snap.fuel[mine])),
-        "comfort": -w.comfort * float(np.sum(np.abs(snap.a[mine]))),
+        "velocity": -w.velocity * float(_sum(np.abs(v[mine] - cfg.v_desired)) / cfg.v_desired),
+        "efficiency": -w.efficiency * float(_sum(snap.fuel[mine])),
+        "comfort": -w.comfort * float(_sum(np.abs(snap.a[mine]))),
     }
 
 
