@@ -126,11 +126,8 @@ class Snapshot:
     @classmethod
     def empty(cls, n: int, time: float = 0.0) -> "Snapshot":
         """A snapshot with no vehicle present."""
-        z = np.zeros(n)
-        zi = np.zeros(n, dtype=np.int64)
-        zb = np.zeros(n, dtype=bool)
-        return cls(time, zb.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), zi.copy(), zi.copy(),
-                   z.copy(), z.copy(), zb.copy(), zb.copy(), 0)
+        z, zi, zb = np.zeros, (n, np.int64), (n, bool)    # a fresh zero array per field
+        return cls(time, z(*zb), z(n), z(n), z(n), z(n), z(n), z(*zi), z(*zi), z(n), z(n), z(*zb), z(*zb), 0)
 
 
 class Simulator(Protocol):

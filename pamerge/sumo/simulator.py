@@ -241,14 +241,16 @@ class SumoSimulator:
         results = api.vehicle.getAllSubscriptionResults()
         if results:
             pos, speed, acc, angle, dist, fuel = self._vars
-            idx = np.fromiter((slot_of[vid] for vid in results), np.int64, len(results))   # (K,)
+            idx = np.fromiter(map(slot_of.__getitem__, results), np.int64, len(results))    # (K,)
             rows = np.array([(*r[pos], r[speed], r[acc], r[angle], r[dist], r[fuel])
                              for r in results.values()], dtype=float)                       # (K, 7)
+            rows[:, 4] = 90.0 - rows[:, 4]                         # SUMO: degrees clockwise from north
+            rows[:, 5] = self._routes.s0[idx] + rows[:, 5]         # s = s0 + distance driven
+            # One scatter of all seven columns: (7, N) rows x, y, v, a, angle, s, fuel, zero where absent.
+            cols = np.zeros((7, len(self.specs)))
+            cols[:, idx] = rows.T
             snap.present[idx] = True
-            snap.x[idx], snap.y[idx], snap.v[idx], snap.a[idx] = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3]
-            snap.angle[idx] = 90.0 - rows[:, 4]                    # SUMO: degrees clockwise from north
-            snap.s[idx] = self._routes.s0[idx] + rows[:, 5]
-            snap.fuel[idx] = rows[:, 6]
+            snap.x, snap.y, snap.v, snap.a, snap.angle, snap.s, snap.fuel = cols
         self._routes.fill_road_and_lane(snap, self.net.merge_x)
         self._count_collisions(snap)
         self._last = snap
@@ -258,6 +260,11 @@ class SumoSimulator:
         """Fill the collision fields of ``snap`` from SUMO's reports (see the module docstring)."""
         mingap = self.cfg.collision_criterion == "mingap"
         reports = self._api.simulation.getCollisions()
+        measured_overlap = not (self.single_criterion and mingap)
+        measured_mingap = not self.single_criterion or mingap
+        if not reports:   # the common step: nothing to classify or count
+            snap.n_overlap, snap.n_mingap = (0 if measured_overlap else -1), (0 if measured_mingap else -1)
+            return
         if self.single_criterion:     # SUMO detected the configured criterion only: take its reports as they are
             overlaps = [not mingap] * len(reports)
         else:
@@ -268,8 +275,6 @@ class SumoSimulator:
                 for vid in (col.collider, col.victim):
                     if vid in self._slot:
                         snap.collided[self._slot[vid]] = True
-        measured_overlap = not (self.single_criterion and mingap)
-        measured_mingap = not self.single_criterion or mingap
         snap.n_overlap = sum(overlaps) if measured_overlap else -1
         snap.n_mingap = len(reports) if measured_mingap else -1
 
