@@ -145,6 +145,8 @@ class MergeEnv(ParallelEnv):
         """Called with every simulation step's :class:`~pamerge.sim.Snapshot` inside ``step``/``step_slots``
         (fast-forwarded steps included, the steps ``reset`` runs before the first departure not): a
         public per-step observer, e.g. to recompute the reward terms under other weights."""
+        self._agents_key: tuple[str, ...] = ()                   # agents whose slots _agent_slots holds
+        self._agents_slots = np.zeros(0, dtype=np.int64)
         self.last_transition: Transition | None = None
         """What the last ``reset``/``step`` produced, as a slot-indexed :class:`~pamerge.transition.Transition`."""
 
@@ -197,13 +199,15 @@ class MergeEnv(ParallelEnv):
         The PettingZoo face of :meth:`step_slots`: agent names in, per-agent dicts out.
         """
         self._check_running("step")
-        slots = dict_actions(actions, self.scenario, self.controller, self.possible_agents)
+        slots = dict_actions(actions, self.scenario, self.controller, self.possible_agents, slot=self._slot)
         before = list(self.agents)
-        tr = self.step_slots(slots)
-        keys = before + [a for a in self._alive_names() if a not in before]
+        tr = self._step(slots)   # dict_actions checked every entry: no second check by step_slots
+        known = set(before)
+        keys = before + [a for a in self._alive_names() if a not in known]
         # Not snapshot.arrived: a vehicle that arrived before a fast-forward is not in the last snapshot's flags.
         collided = tr.collisions > 0
-        terminated = {a: bool(collided or tr.arrived[self._slot[a]]) for a in keys}
+        arrived = tr.arrived.tolist()                     # (N,) python bools: one conversion per step
+        terminated = {a: bool(collided or arrived[self._slot[a]]) for a in keys}
         truncated = {a: bool(self.t >= self.scenario.max_steps and not terminated[a]) for a in keys}
         r = tr.reward
         if self.pad_absent:
@@ -219,7 +223,11 @@ class MergeEnv(ParallelEnv):
         :attr:`last_transition`); ``agents`` is updated as :meth:`step` does.
         """
         self._check_running("step_slots")
-        accel = self._accelerations(slot_actions(actions, self.scenario, self.controller))
+        return self._step(slot_actions(actions, self.scenario, self.controller))
+
+    def _step(self, actions: np.ndarray | None) -> Transition:
+        """:meth:`step_slots` after its checks: ``actions`` is a checked ``(N,)`` slot array or None."""
+        accel = self._accelerations(actions)
         self._arrived[:] = False  # arrivals over every simulation step this call makes (see _advance)
         terms, collisions = self._advance(accel)
         if collisions == 0 and self.t < self.scenario.max_steps:
@@ -230,9 +238,10 @@ class MergeEnv(ParallelEnv):
             self.agents = []
         else:   # arrived vehicles leave; the episode is over once nobody is left and nobody is to come
             self._finished |= self._arrived
-            alive = self._alive_names()
-            stay = [a for a in self.agents if self.alive[self._slot[a]]]       # PettingZoo order: order
-            self.agents = stay + [a for a in alive if a not in stay]          # of appearance
+            alive, slot = self.alive.tolist(), self._slot                      # (N,) python bools
+            stay = [a for a in self.agents if alive[slot[a]]]                  # PettingZoo order: order
+            staying = set(stay)                                                 # of appearance
+            self.agents = stay + [a for a in self._alive_names() if a not in staying]
         over = not self.agents
         terminated = collided or (over and self.t < self.scenario.max_steps)
         return self._transition(terms, collisions, terminated=terminated, truncated=over and not terminated)
@@ -311,12 +320,11 @@ class MergeEnv(ParallelEnv):
         if actions is None or not agents:
             return {}
         dt, v_max = self.scenario.step_length, self.scenario.v_max
-        k = len(agents)
-        slots = np.fromiter((self._slot[a] for a in agents), np.int64, k)                         # (K,)
+        slots = self._agent_slots()                                                               # (K,)
         index = actions[slots]                                                                    # (K,)
         index = np.where(index >= 0, index, self._keep_speed)
         v = self.snapshot.v[slots]                                                                # (K,) m/s
-        acc = np.clip(self._acc[index], -v / dt, (v_max - v) / dt)  # m/s^2: the speed stays in [0, v_max]
+        acc = self._acc[index].clip(-v / dt, (v_max - v) / dt)  # m/s^2: the speed stays in [0, v_max]
         return dict(zip(slots.tolist(), acc.tolist()))
 
     def _advance(self, accel: dict[int, float], hooks: bool = True) -> tuple[dict[str, float], int]:
@@ -354,9 +362,18 @@ class MergeEnv(ParallelEnv):
                         alive=self.alive.copy(), obs=self.obs_array, reward=total_reward(terms), terms=terms,
                         collisions=int(collisions), arrived=self._arrived.copy(), terminated=bool(terminated),
                         truncated=bool(truncated), snapshot=self.snapshot, agents=tuple(self.agents),
-                        slots=np.fromiter((self._slot[a] for a in self.agents), np.int64, len(self.agents)))
+                        slots=self._agent_slots().copy())   # its own array, as every field of a Transition
         self.last_transition = tr
         return tr
+
+    def _agent_slots(self) -> np.ndarray:
+        """``(K,)`` int64 slots of ``self.agents``, in order; rebuilt only when the agents change (shared:
+        do not modify)."""
+        key = tuple(self.agents)
+        if key != self._agents_key:
+            self._agents_key = key
+            self._agents_slots = np.fromiter(map(self._slot.__getitem__, key), np.int64, len(key))
+        return self._agents_slots
 
     def _alive_names(self) -> list[str]:
         return [self.possible_agents[i] for i in np.flatnonzero(self.alive)]

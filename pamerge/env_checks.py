@@ -5,7 +5,7 @@ it and says what is allowed, before the env changes any state.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -65,10 +65,13 @@ def check_vehicles(cfg: ScenarioConfig, vehicles: Any) -> list[VehicleSpec]:
     return specs
 
 
-def dict_actions(actions: Any, cfg: ScenarioConfig, controller: str, agents: Sequence[str]) -> np.ndarray | None:
+def dict_actions(actions: Any, cfg: ScenarioConfig, controller: str, agents: Sequence[str], *,
+                 slot: Mapping[str, int] | None = None) -> np.ndarray | None:
     """A PettingZoo actions dict as an ``(N,)`` slot array (-1: no command); checks every entry.
-    ``agents`` are all possible agents, by slot."""
-    slot = {a: i for i, a in enumerate(agents)}
+    ``agents`` are all possible agents, by slot; ``slot`` may pass their ``{agent: slot}`` map, built
+    once by the caller (the env), instead of here at every call."""
+    if slot is None:
+        slot = {a: i for i, a in enumerate(agents)}
     if not isinstance(actions, dict):
         raise ValueError(f"actions must be a dict {{agent: action index}}, got {type(actions).__name__} "
                          f"{actions!r:.60}")
