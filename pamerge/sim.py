@@ -126,8 +126,16 @@ class Snapshot:
     @classmethod
     def empty(cls, n: int, time: float = 0.0) -> "Snapshot":
         """A snapshot with no vehicle present."""
-        z, zi, zb = np.zeros, (n, np.int64), (n, bool)    # a fresh zero array per field
-        return cls(time, z(*zb), z(n), z(n), z(n), z(n), z(n), z(*zi), z(*zi), z(n), z(n), z(*zb), z(*zb), 0)
+        def f() -> np.ndarray:   # a fresh zero array per field
+            return np.zeros(n)
+
+        def i() -> np.ndarray:
+            return np.zeros(n, np.int64)
+
+        def b() -> np.ndarray:
+            return np.zeros(n, bool)
+
+        return cls(time, b(), f(), f(), f(), f(), f(), i(), i(), f(), f(), b(), b(), 0)
 
 
 class Simulator(Protocol):
