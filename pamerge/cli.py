@@ -30,7 +30,7 @@ from pamerge.shipped import candidates, shipped_dir
 __all__ = ["main", "build_parser", "error_line", "apply_overrides", "OVERRIDE_SECTIONS"]
 
 BENCHMARKS = {"env": "env_throughput.py", "network": "network_throughput.py", "backends": "backend_throughput.py",
-              "training": "training_throughput.py",
+              "training": "training_throughput.py", "exact": "exact_speedups.py",
               "record": "record_overhead.py"}
 BENCH_DIR = shipped_dir("benchmarks")  # beside pamerge/ in a checkout, <prefix>/share/pamerge/ when installed
 

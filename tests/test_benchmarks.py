@@ -21,3 +21,9 @@ def test_training_benchmark_refuses_a_policy_of_another_algorithm(capsys):
     policy = run_dirs("pa-qmix")[0] / "best.pt"
     with pytest.raises(SystemExit, match="is a pa-qmix policy; this benchmark times --algo vqmix"):
         main(["bench", "training", "--preset", "small", "--algo", "vqmix", "--steps", "10", "--policy", str(policy)])
+
+
+def test_exact_speedups_benchmark_checks_both_are_bit_identical(capsys):
+    assert main(["bench", "exact", "--preset", "tiny", "--decisions", "5", "--updates", "2", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("bit-identical: True") == 2, out
