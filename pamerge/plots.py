@@ -29,7 +29,7 @@ __all__ = ["read_metrics", "read_validation", "seed_band", "smooth", "training_c
            "seed_strip", "summary_table", "save", "lane_polygon", "draw_road"]
 
 COLORS = {"pa-qmix": "#1f77b4", "vqmix": "#ff7f0e", "idm": "#2ca02c", "idm-blind": "#d62728", "idm-fast": "#9467bd",
-          "random": "#7f7f7f"}
+          "random": "#7f7f7f", "vqmix-sequential": "#8c564b"}   # the last: the paper-scale VQMIX run of the sequential loop
 TRAIN_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
                 ("collisions", "collisions per episode"), ("fuel_g", "fuel per episode (g)"))
 EVAL_PANELS = (("reward", "reward per episode"), ("mean_speed", "mean velocity (m/s)"),
