@@ -39,7 +39,7 @@ import torch
 from tqdm.auto import tqdm
 
 from pamerge.analysis import EpisodeAttention, neighbour_masks
-from pamerge.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from pamerge.checkpoint import CheckpointError, atomic_write, save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.policies import QMIXPolicy
@@ -180,7 +180,7 @@ def train_parallel(preset: Preset, algo: str, seed: int, out: Path, *, backend: 
                    progress: bool) -> Path:
     """:func:`pamerge.train.train` with the two-process schedule (module docstring); arguments checked there."""
     from pamerge.algorithms import get_algorithm
-    from pamerge.train import CSV_COLUMNS, _policy_payload, _same_configuration
+    from pamerge.train import CSV_COLUMNS, _policy_payload, _resume_checkpoint
 
     algorithm = get_algorithm(algo)
     sc, tc = preset.scenario, preset.train
@@ -192,13 +192,7 @@ def train_parallel(preset: Preset, algo: str, seed: int, out: Path, *, backend: 
     child_state: dict[str, Any] = {"learner": learner.state_dict()}
     start, total_steps, rows, val_rows, best, elapsed, pending = 0, 0, [], [], None, 0.0, None
     if resume:
-        ck = load_checkpoint(ckpt_path)
-        if not _same_configuration(ck.get("config"), config):
-            raise CheckpointError(f"{ckpt_path} was written by a different run configuration; "
-                                  f"resume with the same preset, algo, seed, backend and schedule")
-        if total < int(ck["episode"]):
-            raise ValueError(f"episodes = {total} is invalid: the run in {out} has already done {ck['episode']} "
-                             f"episodes; --episodes is the total, so give at least {ck['episode']}")
+        ck = _resume_checkpoint(out, config, total, "preset, algo, seed, backend and schedule")
         replay_file = out / ck["replay_file"]
         if not replay_file.is_file():
             raise CheckpointError(f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot "

@@ -74,6 +74,19 @@ def _same_configuration(saved: Any, config: dict[str, Any]) -> bool:
     return all(saved[k] == config[k] for k in config if k != "preset")
 
 
+def _resume_checkpoint(out: Path, config: dict[str, Any], total: int, same: str) -> dict[str, Any]:
+    """The checkpoint a resumed run of ``config`` continues from, checked: written by the same run
+    configuration (``same`` names what must match, for the error) and not past ``total`` episodes."""
+    ckpt_path = out / "checkpoint.pt"
+    ck = load_checkpoint(ckpt_path)
+    if not _same_configuration(ck.get("config"), config):
+        raise CheckpointError(f"{ckpt_path} was written by a different run configuration; resume with the same {same}")
+    if total < int(ck["episode"]):
+        raise ValueError(f"episodes = {total} is invalid: the run in {out} has already done {ck['episode']} "
+                         f"episodes; --episodes is the total, so give at least {ck['episode']}")
+    return ck
+
+
 def _load_replay(path: Path) -> ReplayBuffer:
     """The replay memory saved beside a checkpoint; a missing or damaged file is a :class:`CheckpointError`."""
     try:
@@ -118,13 +131,7 @@ def train(preset: Preset, algo: str, seed: int, out: Path | str, *, backend: str
     start, total_steps, rows, val_rows, best, elapsed = 0, 0, [], [], None, 0.0
     config = {"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend}
     if resume:
-        ck = load_checkpoint(ckpt_path)
-        if not _same_configuration(ck.get("config"), config):
-            raise CheckpointError(f"{ckpt_path} was written by a different run configuration; "
-                                  f"resume with the same preset, algo, seed and backend")
-        if total < int(ck["episode"]):
-            raise ValueError(f"episodes = {total} is invalid: the run in {out} has already done {ck['episode']} "
-                             f"episodes; --episodes is the total, so give at least {ck['episode']}")
+        ck = _resume_checkpoint(out, config, total, "preset, algo, seed and backend")
         learner.load_state_dict(ck["learner"])
         replay = _load_replay(out / ck["replay_file"])
         rng.bit_generator.state = json.loads(ck["numpy_rng"])

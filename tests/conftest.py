@@ -43,3 +43,36 @@ def spec() -> Callable[..., VehicleSpec]:
     def make(slot: int, route: str = "HW", lane: int = 0, depart: float = 0.0, speed: float = 10.0) -> VehicleSpec:
         return VehicleSpec(slot=slot, route=route, lane=lane, depart=depart, speed=speed, length=5.0)  # type: ignore[arg-type]
     return make
+
+
+def run_killed_after_checkpoint(code: str, run: Any, episode: int, timeout: float = 180.0) -> int:
+    """Run ``python -c code run`` (a training script writing its run folder ``run``), SIGKILL it once
+    ``run/checkpoint.pt`` has reached ``episode``, and return the episode the checkpoint it left holds."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from pamerge.checkpoint import CheckpointError, load_checkpoint
+
+    ckpt = Path(run) / "checkpoint.pt"
+    proc = subprocess.Popen([sys.executable, "-c", code, str(run)])
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if load_checkpoint(ckpt)["episode"] >= episode:
+                break
+        except CheckpointError:
+            pass
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return int(load_checkpoint(ckpt)["episode"])
+
+
+@pytest.fixture
+def kill_after_checkpoint() -> Callable[..., int]:
+    """:func:`run_killed_after_checkpoint`, as a fixture."""
+    return run_killed_after_checkpoint

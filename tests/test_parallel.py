@@ -1,11 +1,6 @@
 """Two-process training (pamerge.parallel): a fixed schedule, so a seed gives one run, resumable exactly."""
 
 import csv
-import os
-import signal
-import subprocess
-import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,22 +33,10 @@ def _weights(path: Path) -> dict:
     return load_checkpoint(path)["agent"]
 
 
-def test_parallel_run_is_reproducible_and_resumes_exactly_after_a_kill(tmp_path):
+def test_parallel_run_is_reproducible_and_resumes_exactly_after_a_kill(tmp_path, kill_after_checkpoint):
     full = train(FAST, "pa-qmix", 3, tmp_path / "full", episodes=6, progress=False, parallel=True)
     part = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", FAST_CODE, str(part)])
-    deadline = time.time() + 180
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            if load_checkpoint(part / "checkpoint.pt")["episode"] >= 3:
-                break
-        except CheckpointError:
-            pass
-        time.sleep(0.05)
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)      # the learning process is a daemon child: it goes too
-    proc.wait()
-    killed_at = load_checkpoint(part / "checkpoint.pt")["episode"]
+    killed_at = kill_after_checkpoint(FAST_CODE, part, 3)      # the learning process is a daemon child: it goes too
     assert killed_at < 6, "the run finished before it could be killed; make the test run longer"
     train(FAST, "pa-qmix", 3, part, episodes=6, resume=True, progress=False, parallel=True)
     assert _rows(part) == _rows(full) and len(_rows(full)) == 6

@@ -1,11 +1,7 @@
 """Training end to end on real SUMO: runs, resumes exactly after a kill, refuses bad checkpoints."""
 
 import csv
-import os
-import signal
 import subprocess
-import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,7 +53,7 @@ def test_train_tiny_preset_end_to_end(tmp_path):
     assert policy.name == "pa-qmix"
 
 
-def test_same_seed_same_run_and_kill_resume_continues_identically(tmp_path):
+def test_same_seed_same_run_and_kill_resume_continues_identically(tmp_path, kill_after_checkpoint):
     full = train(FAST, "vqmix", 3, tmp_path / "full", episodes=6, progress=False)
     # Kill a second run of the same configuration after its third checkpoint, then resume it.
     code = ("import sys; from dataclasses import replace; from pamerge.config import *; from pamerge.train import train\n"
@@ -66,19 +62,7 @@ def test_same_seed_same_run_and_kill_resume_continues_identically(tmp_path):
             " train=replace(T.train, batch_size=16, learning_starts=16, update_every=2, validate_every=2))\n"
             "train(P, 'vqmix', 3, sys.argv[1], episodes=6, progress=False)\n")
     part = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-c", code, str(part)])
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            if load_checkpoint(part / "checkpoint.pt")["episode"] >= 3:
-                break
-        except CheckpointError:
-            pass
-        time.sleep(0.05)
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    killed_at = load_checkpoint(part / "checkpoint.pt")["episode"]
+    killed_at = kill_after_checkpoint(code, part, 3)
     assert killed_at < 6, "the run finished before it could be killed; make the test run longer"
     train(FAST, "vqmix", 3, part, episodes=6, resume=True, progress=False)
     assert _rows(part) == _rows(full)
