@@ -40,7 +40,6 @@ In an episode loop (the network's forward pass in ``policy.act`` fills ``last_at
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -51,6 +50,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pamerge.observation import NONE
+from pamerge.run_folder import METRICS, read_config, read_csv
 
 if TYPE_CHECKING:
     from pamerge.record.trace import EpisodeTrace
@@ -314,13 +314,12 @@ def _finite_or_none(x: float) -> float | None:
 
 def _late_entropies(run: Path, last_fraction: float) -> dict[str, Any]:
     """Mean of each entropy column over the last ``last_fraction`` of a run's ``metrics.csv`` episodes."""
-    path = run / "metrics.csv"
+    path = run / METRICS
     if not path.is_file():
         raise ValueError(
             f"run folder {run} has no metrics.csv (give folders written by pamerge train)"
         )
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    rows = read_csv(path)
     if not rows:
         raise ValueError(f"{path} has no episodes yet")
     missing = [c for c in _ENTROPY_COLUMNS if c not in rows[0]]
@@ -395,12 +394,11 @@ def experiment_table(
         seeds: dict[str, dict[str, Any]] = {}
         info: dict[str, Any] = {}
         for run in map(Path, runs):
-            cfg_path = run / "config.json"
-            if not cfg_path.is_file():
+            cfg = read_config(run)
+            if cfg is None:
                 raise ValueError(
                     f"run folder {run} has no config.json (give folders written by pamerge train)"
                 )
-            cfg = json.loads(cfg_path.read_text())
             model = cfg["preset"]["model"]
             rep = {
                 k: model.get(k, default)

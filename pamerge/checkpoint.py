@@ -5,8 +5,11 @@ Two kinds share one format (a dict of tensors and plain values):
 * a *training checkpoint* (``checkpoint.pt``): the networks, target networks, optimiser, RNG states and
   loop counters, enough to resume a run exactly (the replay memory sits beside it in
   ``replay-e<episode>.npz``);
-* a *policy* (``policy.pt``): the utility and mixer weights with the preset and algorithm, all that
-  evaluation and recording need (a few hundred kB).
+* a *policy* (``policy.pt``, ``best.pt``): the utility and mixer weights with the preset and algorithm,
+  all that evaluation and recording need (a few hundred kB).
+
+What each holds, and the rest of a run folder, is :mod:`pamerge.run_folder`'s; this module is the file
+format and safe writing. Importing it needs no torch (loading and saving do).
 """
 
 from __future__ import annotations
@@ -21,8 +24,6 @@ import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
-
-import torch
 
 from pamerge.algorithms import ALGOS
 
@@ -113,12 +114,16 @@ def check_writable_file(path: Path | str, name: str = "out", suffix: str | None 
 
 def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
     """Atomically save ``payload`` (tensors, state dicts, str/int/float/bool/lists/dicts) with the format tag."""
+    import torch  # here, not at import: atomic_write and the checks need no torch
+
     data = {"format": FORMAT, "version": VERSION, **payload}
     atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
 def load_checkpoint(path: Path | str) -> dict[str, Any]:
     """Load and check a checkpoint; any problem raises :class:`CheckpointError` with a clear message."""
+    import torch
+
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(
@@ -170,6 +175,8 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
 
 def _non_finite(state: Any) -> str | None:
     """The name of the first tensor in ``state`` (a state dict) holding NaN or inf, else None."""
+    import torch
+
     if not isinstance(state, dict):
         return None
     for key, value in state.items():

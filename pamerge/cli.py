@@ -1,8 +1,10 @@
 """The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``bench``.
 
 ``pamerge train --set SECTION.FIELD=VALUE`` (repeatable) changes one field of the preset
-(:func:`apply_overrides`), e.g. ``--set model.history_features=relative``; the run's ``config.json`` and
-checkpoints hold the changed preset, so ``evaluate``, ``record`` and ``load_policy`` rebuild that network.
+(:meth:`Preset.with_overrides <pamerge.config.Preset.with_overrides>`), e.g.
+``--set model.history_features=relative``; the run's ``config.json`` and checkpoints hold the changed
+preset, so ``evaluate``, ``record`` and ``load_policy`` rebuild that network. A ``--resume`` is checked
+by :func:`pamerge.train.train` itself.
 
 Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
 one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
@@ -13,19 +15,23 @@ outputs are checked before any simulation runs.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import runpy
 import sys
 import time
-import typing
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from pamerge.algorithms import ALGOS
-from pamerge.config import BACKENDS, COLLISION_CRITERIA, PRESETS, Preset, get_preset
+from pamerge.config import (
+    BACKENDS,
+    COLLISION_CRITERIA,
+    PRESET_SECTIONS,
+    PRESETS,
+    Preset,
+    get_preset,
+)
 from pamerge.shipped import candidates, shipped_dir
 
 __all__ = ["main", "build_parser", "error_line", "apply_overrides", "OVERRIDE_SECTIONS"]
@@ -43,79 +49,14 @@ BENCH_DIR = shipped_dir(
 )  # beside pamerge/ in a checkout, <prefix>/share/pamerge/ when installed
 
 
-OVERRIDE_SECTIONS = ("scenario", "reward", "model", "train")
-"""The parts of a :class:`~pamerge.config.Preset` that ``--set SECTION.FIELD=VALUE`` can change."""
-
-_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
-
-
-def _parse_value(text: str, kind: Any, where: str) -> Any:
-    """``text`` as a value of the field type ``kind`` (bool, int, float, str, or a tuple of numbers)."""
-
-    def fail(allowed: str) -> typing.NoReturn:
-        raise ValueError(f"--set {where}={text!r} is invalid: {allowed}")
-
-    if kind is bool:
-        if text.lower() in _TRUE + _FALSE:
-            return text.lower() in _TRUE
-        fail(f"expected true or false (or {'/'.join(_TRUE[1:])} / {'/'.join(_FALSE[1:])})")
-    if kind is int:
-        try:
-            return int(text)
-        except ValueError:
-            fail("expected an integer")
-    if kind is float:
-        try:
-            return float(text)
-        except ValueError:
-            fail("expected a number")
-    if kind is str:
-        return text
-    if typing.get_origin(kind) is tuple:  # e.g. feature_scale = 0.01,0.1,0.1,0.2
-        args = typing.get_args(kind)
-        item = args[0] if args else float
-        try:
-            return tuple(item(v) for v in text.split(","))
-        except ValueError:
-            fail("expected comma-separated numbers, e.g. 0.01,0.1,0.1,0.2")
-    fail(f"fields of type {kind} cannot be set from the command line")
+OVERRIDE_SECTIONS = PRESET_SECTIONS
+"""The parts of a :class:`~pamerge.config.Preset` that ``--set SECTION.FIELD=VALUE`` can change (kept
+here for one release: :data:`pamerge.config.PRESET_SECTIONS`)."""
 
 
 def apply_overrides(preset: Preset, overrides: Sequence[str]) -> Preset:
-    """``preset`` with each ``"SECTION.FIELD=VALUE"`` of ``overrides`` applied, in order.
-
-    ``SECTION`` is one of :data:`OVERRIDE_SECTIONS`; ``VALUE`` is parsed by the field's type (``true`` /
-    ``false`` for flags, comma-separated numbers for tuples) and checked by the section's own validation.
-    The result's name records the changes (``small+model.history_features=relative``). Bad input raises
-    ``ValueError`` naming the bad part and what is allowed.
-    """
-    parts = {name: getattr(preset, name) for name in OVERRIDE_SECTIONS}
-    for item in overrides:
-        key, eq, text = item.partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not eq or not dot or not name:
-            raise ValueError(
-                f"--set {item!r} is invalid: expected SECTION.FIELD=VALUE, e.g. "
-                f"model.history_features=relative (sections: {', '.join(OVERRIDE_SECTIONS)})"
-            )
-        if section not in parts:
-            raise ValueError(
-                f"--set {item!r}: unknown section {section!r}; choose one of {list(OVERRIDE_SECTIONS)}"
-            )
-        kind = type(parts[section])
-        hints = typing.get_type_hints(kind)
-        fields = [f.name for f in dataclasses.fields(kind)]
-        if name not in fields:
-            raise ValueError(
-                f"--set {item!r}: {kind.__name__} has no field {name!r}; its fields: {fields}"
-            )
-        value = _parse_value(text.strip(), hints[name], key.strip())
-        parts[section] = dataclasses.replace(
-            parts[section], **{name: value}
-        )  # validates the new value
-    if not overrides:
-        return preset
-    return Preset(name="+".join([preset.name, *(o.replace(" ", "") for o in overrides)]), **parts)
+    """:meth:`Preset.with_overrides <pamerge.config.Preset.with_overrides>` (kept for one release)."""
+    return preset.with_overrides(overrides)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -301,49 +242,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _recorded(out: Path) -> dict:
-    """``out/config.json`` as a dict ({} if there is none or it cannot be read)."""
-    try:
-        data = json.loads((out / "config.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
-def _resume_mismatch(preset: Preset, out: Path) -> str | None:
-    """For ``--resume``: the ``--set`` options that would rebuild the preset recorded in ``out/config.json``
-    (None if it matches, or there is no readable record: then train's own check speaks)."""
-    recorded = _recorded(out).get("preset")
-    if not isinstance(recorded, dict):
-        return None
-    built = json.loads(json.dumps(preset.to_dict()))  # tuples -> lists, as in the file
-    diff = [
-        f"{section}.{name}={','.join(map(str, v)) if isinstance(v, list) else v}"
-        for section in OVERRIDE_SECTIONS
-        if isinstance(recorded.get(section), dict)
-        for name, v in recorded[section].items()
-        if built[section].get(name) != v
-    ]
-    return " ".join(f"--set {d}" for d in diff) if diff else None
-
-
 def _train(a: argparse.Namespace) -> None:
     from pamerge.train import train
 
-    preset = apply_overrides(get_preset(a.preset), a.overrides)
-    if a.resume:
-        need = _resume_mismatch(preset, a.out)
-        if need:
-            raise ValueError(
-                f"--resume: the run in {a.out} was trained with a different {a.preset!r} preset; "
-                f"resume with the same options: {need}"
-            )
-        schedule = _recorded(a.out).get("schedule", "sequential")
-        if (schedule == "parallel") != a.parallel:
-            raise ValueError(
-                f"--resume: the run in {a.out} was trained {'with' if a.parallel is False else 'without'}"
-                f" --parallel; resume it {'with' if a.parallel is False else 'without'} --parallel"
-            )
+    preset = get_preset(a.preset).with_overrides(a.overrides)  # train() checks a --resume
     out = train(
         preset,
         a.algo,
@@ -454,7 +356,7 @@ def _sweep(a: argparse.Namespace) -> None:
         raise ValueError(
             "--num-cpus sizes a local Ray; it cannot be combined with --address (the cluster has its own)"
         )
-    preset = apply_overrides(get_preset(a.preset), a.overrides)
+    preset = get_preset(a.preset).with_overrides(a.overrides)
     result = sweep(
         preset,
         a.algo.split(","),
@@ -566,7 +468,7 @@ def error_line(err: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``pamerge`` console script; returns the exit status."""
     from pamerge.checkpoint import CheckpointError
-    from pamerge.train import TrainingDiverged
+    from pamerge.qmix import TrainingDiverged
 
     a = build_parser().parse_args(argv)
     handlers = {

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +36,7 @@ __all__ = [
     "ModelConfig",
     "TrainConfig",
     "Preset",
+    "PRESET_SECTIONS",
     "PRESETS",
     "get_preset",
 ]
@@ -468,6 +471,91 @@ class Preset:
             raw = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
             parts[key] = kind(**raw)
         return cls(**parts)
+
+    def with_overrides(self, overrides: Sequence[str]) -> Preset:
+        """This preset with each ``"SECTION.FIELD=VALUE"`` of ``overrides`` applied, in order
+        (``pamerge train --set``).
+
+        ``SECTION`` is one of :data:`PRESET_SECTIONS`; ``VALUE`` is parsed by the field's type (``true`` /
+        ``false`` for flags, comma-separated numbers for tuples) and checked by the section's own
+        validation. The result's name records the changes (``small+model.history_features=relative``);
+        no overrides give this preset itself. Bad input raises ``ValueError`` naming the bad part and
+        what is allowed.
+        """
+        if not overrides:
+            return self
+        sections = _sections(type(self))
+        parts = {name: getattr(self, name) for name in sections}
+        for item in overrides:
+            key, eq, text = item.partition("=")
+            section, dot, name = key.strip().partition(".")
+            if not eq or not dot or not name:
+                raise ValueError(
+                    f"--set {item!r} is invalid: expected SECTION.FIELD=VALUE, e.g. "
+                    f"model.history_features=relative (sections: {', '.join(sections)})"
+                )
+            if section not in parts:
+                raise ValueError(
+                    f"--set {item!r}: unknown section {section!r}; choose one of {list(sections)}"
+                )
+            kind = type(parts[section])
+            fields = [f.name for f in dataclasses.fields(kind)]
+            if name not in fields:
+                raise ValueError(
+                    f"--set {item!r}: {kind.__name__} has no field {name!r}; its fields: {fields}"
+                )
+            value = _parse_value(text.strip(), typing.get_type_hints(kind)[name], key.strip())
+            parts[section] = dataclasses.replace(parts[section], **{name: value})  # validates it
+        name = "+".join([self.name, *(o.replace(" ", "") for o in overrides)])
+        return dataclasses.replace(self, name=name, **parts)
+
+
+def _sections(kind: type) -> tuple[str, ...]:
+    """The fields of the preset class ``kind`` that hold a config dataclass, in declaration order."""
+    return tuple(
+        f.name
+        for f in dataclasses.fields(kind)
+        if f.default_factory is not dataclasses.MISSING
+        and dataclasses.is_dataclass(f.default_factory)
+    )
+
+
+PRESET_SECTIONS = _sections(Preset)
+"""The configuration sections of a :class:`Preset` (each a frozen dataclass): what ``--set`` can change."""
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _parse_value(text: str, kind: Any, where: str) -> Any:
+    """``text`` as a value of the field type ``kind`` (bool, int, float, str, or a tuple of numbers)."""
+
+    def fail(allowed: str) -> typing.NoReturn:
+        raise ValueError(f"--set {where}={text!r} is invalid: {allowed}")
+
+    if kind is bool:
+        if text.lower() in _TRUE + _FALSE:
+            return text.lower() in _TRUE
+        fail(f"expected true or false (or {'/'.join(_TRUE[1:])} / {'/'.join(_FALSE[1:])})")
+    if kind is int:
+        try:
+            return int(text)
+        except ValueError:
+            fail("expected an integer")
+    if kind is float:
+        try:
+            return float(text)
+        except ValueError:
+            fail("expected a number")
+    if kind is str:
+        return text
+    if typing.get_origin(kind) is tuple:  # e.g. feature_scale = 0.01,0.1,0.1,0.2
+        args = typing.get_args(kind)
+        item = args[0] if args else float
+        try:
+            return tuple(item(v) for v in text.split(","))
+        except ValueError:
+            fail("expected comma-separated numbers, e.g. 0.01,0.1,0.1,0.2")
+    fail(f"fields of type {kind} cannot be set from the command line")
 
 
 PRESETS: dict[str, Preset] = {

@@ -38,20 +38,42 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from pamerge.algorithms import get_algorithm
 from pamerge.analysis import EpisodeAttention, neighbour_masks
-from pamerge.checkpoint import CheckpointError, atomic_write, save_checkpoint
+from pamerge.checkpoint import save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
-from pamerge.policies import QMIXPolicy
-from pamerge.qmix import EpsilonGreedyActor, QMixLearner, epsilon, learning_rate, target_update_due
+from pamerge.qmix import (
+    EpsilonGreedyActor,
+    QMixLearner,
+    TrainingDiverged,
+    epsilon,
+    learning_rate,
+    target_update_due,
+    update_due,
+)
 from pamerge.replay import ReplayBuffer
+from pamerge.run_folder import (
+    PARALLEL,
+    POLICY,
+    Resumed,
+    RunConfig,
+    checkpoint_payload,
+    episode_row,
+    policy_payload,
+    replay_name,
+    save_replay,
+    with_updates,
+    write_checkpoint,
+    write_metrics,
+)
 from pamerge.runner import rollout
-from pamerge.seeds import episode_seed, validation_seeds
-from pamerge.validation import BEST_RULE, VALIDATION_COLUMNS, better, read_csv, validate, write_csv
+from pamerge.seeds import episode_seed
+from pamerge.validation import Validator
 
 __all__ = ["SCHEDULE", "sampling_rng", "train_parallel"]
 
-SCHEDULE = "parallel"
+SCHEDULE = PARALLEL
 """The value of ``config.json``'s ``"schedule"`` for a two-process run (sequential runs have no key)."""
 
 
@@ -104,12 +126,7 @@ def _learner_main(
             if msg[0] == "stop":
                 return
             if msg[0] == "save":
-
-                def write_replay(tmp: Path) -> None:
-                    with open(tmp, "wb") as fh:
-                        replay.save(fh)
-
-                atomic_write(msg[1], write_replay)
+                save_replay(msg[1], replay)
                 conn.send(("saved", learner.state_dict(), json.dumps(rng.bit_generator.state)))
                 continue
             _, episode, records, n_updates, lr, refresh = msg
@@ -172,8 +189,6 @@ class _LearningProcess:
 
     def receive(self, kind: str) -> tuple[Any, ...]:
         """The next answer, which must be ``kind``; a failure of the learning process is raised here."""
-        from pamerge.train import TrainingDiverged
-
         try:
             msg = self.conn.recv()
         except (EOFError, ConnectionError):
@@ -205,139 +220,62 @@ class _LearningProcess:
 
 # -- the acting process: the training loop ---------------------------------------------------------
 def train_parallel(
-    preset: Preset,
-    algo: str,
-    seed: int,
-    out: Path,
-    *,
-    backend: str,
-    resume: bool,
-    total: int,
-    progress: bool,
-) -> Path:
-    """:func:`pamerge.train.train` with the two-process schedule (module docstring); arguments checked there."""
-    from pamerge.algorithms import get_algorithm
-    from pamerge.train import CSV_COLUMNS, _policy_payload, _resume_checkpoint
-
-    algorithm = get_algorithm(algo)
+    run: RunConfig, out: Path, total: int, *, resumed: Resumed | None, progress: bool
+) -> None:
+    """:func:`pamerge.train.train` with the two-process schedule (module docstring); arguments and the
+    run folder checked there."""
+    preset, algo, seed = run.preset, run.algo, run.seed
+    attention = get_algorithm(algo).attention
     sc, tc = preset.scenario, preset.train
+    # -- set up: networks, RNGs, the learning process's state (fresh, or from the last checkpoint) ---
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)  # exploration only; sampling is the learner's
-    learner = QMixLearner(
-        sc, preset.model, tc, attention=algorithm.attention
-    )  # initial weights; then a mirror
-    ckpt_path = out / "checkpoint.pt"
-    config = {
-        "preset": preset.to_dict(),
-        "algo": algo,
-        "seed": seed,
-        "backend": backend,
-        "schedule": SCHEDULE,
-    }
+    # The initial weights; then a mirror of the learning process's, taken after each episode's updates.
+    learner = QMixLearner(sc, preset.model, tc, attention=attention)
     child_state: dict[str, Any] = {"learner": learner.state_dict()}
-    start, total_steps, rows, val_rows, best, elapsed, pending = 0, 0, [], [], None, 0.0, None
-    if resume:
-        ck = _resume_checkpoint(out, config, total, "preset, algo, seed, backend and schedule")
-        replay_file = out / ck["replay_file"]
-        if not replay_file.is_file():
-            raise CheckpointError(
-                f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot "
-                f"resume"
-            )
+    start, total_steps, rows, pending = 0, 0, [], None
+    if resumed is not None:
+        ck = resumed.checkpoint
         learner.agent.load_state_dict(ck["agent"])
         learner.mixer.load_state_dict(ck["mixer"])
         child_state = {
             "learner": ck["learner"],
             "rng": ck["sampling_rng"],
-            "replay": str(replay_file),
+            "replay": str(resumed.replay_file),
         }
-        rng.bit_generator.state = json.loads(ck["numpy_rng"])
-        torch.set_rng_state(ck["torch_rng"])
-        start, total_steps, best, pending = (
-            int(ck["episode"]),
-            int(ck["total_steps"]),
-            ck.get("best"),
-            _from_checkpoint(ck["pending"]),
-        )
-        acted = start - 1 if pending else start  # episodes whose row and updates are complete
-        rows = [r for r in read_csv(out / "metrics.csv") if int(r["episode"]) < acted]
-        val_rows = [r for r in read_csv(out / "validation.csv") if int(r["episode"]) <= acted]
-        elapsed = (
-            float(pending["row"]["wall_time"])
-            if pending
-            else (float(rows[-1]["wall_time"]) if rows else 0.0)
-        )
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(config, indent=2)))
+        resumed.restore_rngs(rng)
+        start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
+        pending = _from_checkpoint(ck["pending"])
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread per process: the two processes take the two cores
-    env = MergeEnv(sc, preset.reward, backend, seed=seed)
+    env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
     actor = EpsilonGreedyActor(learner, rng)
-    greedy = QMIXPolicy(learner.agent, algo, preset)
-    learner.agent.train()
-    val_seeds = validation_seeds(tc.validation_episodes)
-    t_start = time.perf_counter() - elapsed
+    validator = Validator(out, run, env, learner, total, resumed)
+    t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
     bar = tqdm(
         total=total, initial=start, disable=not progress, desc=f"{algo} seed {seed} (parallel)"
     )
-    proc = _LearningProcess(preset, algorithm.attention, seed, child_state)
-
-    def run_validation(done: int) -> None:
-        nonlocal best
-        row = validate(env, greedy, val_seeds, done)
-        learner.agent.train()
-        val_rows.append(row)
-        write_csv(out / "validation.csv", VALIDATION_COLUMNS, val_rows)
-        if better(row, best, sc.v_min):
-            best = {
-                "episode": done,
-                "collisions": row["collisions"],
-                "reward": row["reward"],
-                "mean_speed": row["mean_speed"],
-            }
-            save_checkpoint(
-                out / "best.pt",
-                _policy_payload(
-                    algo,
-                    preset,
-                    seed,
-                    learner,
-                    done,
-                    kind="best",
-                    rule=BEST_RULE,
-                    validation=row,
-                    schedule=SCHEDULE,
-                ),
-            )
+    proc = _LearningProcess(preset, attention, seed, child_state)
 
     def checkpoint(next_episode: int) -> None:
-        name = f"replay-e{next_episode}.npz"
+        name = replay_name(next_episode)
         proc.send("save", str(out / name))
         learner_state, sampling = proc.receive("saved")
-        save_checkpoint(
-            ckpt_path,
-            {
-                "algo": algo,
-                "preset": preset.to_dict(),
-                "config": config,
-                "episode": next_episode,
-                "total_steps": total_steps,
-                "agent": learner.agent.state_dict(),
-                "mixer": learner.mixer.state_dict(),
-                "learner": learner_state,
-                "replay_file": name,
-                "best": best,
-                "pending": _to_checkpoint(pending),
-                "numpy_rng": json.dumps(rng.bit_generator.state),
-                "sampling_rng": sampling,
-                "torch_rng": torch.get_rng_state(),
-            },
+        payload = checkpoint_payload(
+            run,
+            episode=next_episode,
+            total_steps=total_steps,
+            agent=learner.agent,
+            mixer=learner.mixer,
+            learner=learner_state,
+            replay_file=name,
+            best=validator.best,
+            rng=rng,
+            pending=_to_checkpoint(pending),
+            sampling_rng=sampling,
         )
-        for old in out.glob("replay-e*.npz"):
-            if old.name != name:
-                old.unlink()
-        write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
+        write_checkpoint(out, payload)
+        write_metrics(out, rows)
 
     k, inflight = start, None
     try:
@@ -348,22 +286,16 @@ def train_parallel(
                 episode, losses, weights = proc.receive("learned")
                 learner.agent.load_state_dict(weights["agent"])
                 learner.mixer.load_state_dict(weights["mixer"])
-                rows.append(
-                    {
-                        **inflight,
-                        "loss": float(np.mean(losses)) if losses else float("nan"),
-                        "updates": len(losses),
-                    }
-                )
-                write_csv(out / "metrics.csv", CSV_COLUMNS, rows)
+                rows.append(with_updates(inflight, losses))
+                write_metrics(out, rows)
                 inflight = None
-                if val_seeds and ((episode + 1) % tc.validate_every == 0 or episode + 1 == total):
+                if validator.due(episode + 1):
                     validate_done = episode + 1
             # The checkpoint is taken here, between two episodes' updates, also at the end (k == total): a run
             # continued with more --episodes is then the one an uninterrupted longer run would have been.
             if pending is not None and (k % tc.checkpoint_every == 0 or k == total) and k > start:
                 if validate_done is not None:  # before the checkpoint, so that it holds the check
-                    run_validation(validate_done)
+                    validator.check(validate_done)
                     validate_done = None
                 checkpoint(k)
             if pending is not None:
@@ -377,7 +309,7 @@ def train_parallel(
                 )
                 inflight, pending = pending["row"], None
             if validate_done is not None:  # while the learner works
-                run_validation(validate_done)
+                validator.check(validate_done)
             if k >= total:
                 continue
             # -- act one episode with the weights of now ------------------------------------------
@@ -387,20 +319,17 @@ def train_parallel(
             focus = EpisodeAttention()
             n_updates, j = 0, -1
             for step in rollout(env, actor, ep_seed):
-                focus.add(learner.agent.last_attention, neighbour_masks(step.state))
+                focus.add(
+                    learner.agent.last_attention, neighbour_masks(step.state)
+                )  # of this decision
                 j = local.add_step(k, step, j)
                 total_steps += 1
-                if total_steps % tc.update_every == 0 and total_steps >= max(tc.learning_starts, 1):
+                # The learner will hold every step acted so far: the sequential loop's count of stored
+                # transitions at this step.
+                if update_due(total_steps, total_steps, tc):
                     n_updates += 1
             m = env.episode_metrics()
-            row = {
-                "episode": k,
-                "episode_seed": ep_seed,
-                **m,
-                **focus.result(),
-                "epsilon": eps,
-                "wall_time": round(time.perf_counter() - t_start, 3),
-            }
+            row = episode_row(k, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
             pending = {"episode": k, "records": local.records(), "n_updates": n_updates, "row": row}
             bar.update(1)
             bar.set_postfix(
@@ -412,8 +341,4 @@ def train_parallel(
         env.close()
         bar.close()
         torch.set_num_threads(threads)
-    save_checkpoint(
-        out / "policy.pt",
-        _policy_payload(algo, preset, seed, learner, total, kind="final", schedule=SCHEDULE),
-    )
-    return out
+    save_checkpoint(out / POLICY, policy_payload(run, learner.agent, learner.mixer, total, "final"))

@@ -8,7 +8,6 @@ seed is drawn thin and the mean bold, with its 95% confidence band over seeds.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,6 +20,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
 from pamerge.config import ScenarioConfig  # noqa: E402
+from pamerge.run_folder import read_metrics, read_validation  # noqa: E402  (kept importable here)
 from pamerge.sim import ROAD_RAMP, Snapshot  # noqa: E402
 
 if TYPE_CHECKING:
@@ -63,16 +63,6 @@ EVAL_PANELS = (
 )
 
 
-def read_metrics(run: Path | str) -> dict[str, np.ndarray]:
-    """A run folder's ``metrics.csv`` as ``{column: (E,) array}``."""
-    with open(Path(run) / "metrics.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return {
-        k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows])
-        for k in rows[0]
-    }
-
-
 def smooth(x: np.ndarray, window: int) -> np.ndarray:
     """Trailing moving average over ``window`` episodes (shorter at the start)."""
     if window <= 1:
@@ -91,16 +81,6 @@ def save(fig: plt.Figure, out: Path | str | None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out.with_suffix(".png"), dpi=110, bbox_inches="tight")
     fig.savefig(out.with_suffix(".svg"), bbox_inches="tight", metadata={"Date": None})
-
-
-def read_validation(run: Path | str) -> dict[str, np.ndarray] | None:
-    """A run folder's ``validation.csv`` as ``{column: (C,) array}``, or None if it has none."""
-    path = Path(run) / "validation.csv"
-    if not path.exists():
-        return None
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else None
 
 
 def seed_band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

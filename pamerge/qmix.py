@@ -31,6 +31,7 @@ __all__ = [
     "epsilon",
     "learning_rate",
     "target_update_due",
+    "update_due",
     "td_target",
     "qmix_loss",
     "chosen_q",
@@ -38,6 +39,7 @@ __all__ = [
     "epsilon_greedy",
     "EpsilonGreedyActor",
     "QMixLearner",
+    "TrainingDiverged",
 ]
 
 
@@ -59,6 +61,18 @@ def learning_rate(episode: int, cfg: TrainConfig, episodes: int | None = None) -
 def target_update_due(episode: int, cfg: TrainConfig) -> bool:
     """True after episode ``episode`` (0-based) when the target networks are to be refreshed."""
     return (episode + 1) % cfg.target_update_episodes == 0
+
+
+def update_due(step: int, stored: int, cfg: TrainConfig) -> bool:
+    """True when a gradient update follows env step ``step`` (1-based, counted over the whole run):
+    one every ``update_every`` steps, once the replay holds ``stored >= learning_starts`` (at least 1)
+    transitions."""
+    return step % cfg.update_every == 0 and stored >= max(cfg.learning_starts, 1)
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite (:meth:`QMixLearner.update` returns it); the last good
+    checkpoint of the run is kept."""
 
 
 def td_target(reward: Tensor, done: Tensor, next_q_tot: Tensor, gamma: float) -> Tensor:

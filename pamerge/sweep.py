@@ -32,6 +32,7 @@ from typing import Any
 from pamerge.algorithms import ALGOS
 from pamerge.checkpoint import check_writable_dir, load_checkpoint
 from pamerge.config import Preset
+from pamerge.run_folder import CHECKPOINT, POLICY, RunConfig, read_config
 from pamerge.seeds import check_seed
 
 __all__ = [
@@ -98,40 +99,30 @@ def parse_names(text: str | Sequence[str], allowed: Sequence[str], what: str) ->
     return names
 
 
-def run_config(preset: Preset, algo: str, seed: int, backend: str) -> dict[str, Any]:
-    """The ``config.json`` that :func:`pamerge.train.train` writes for this run (JSON-normalised)."""
-    return json.loads(
-        json.dumps({"preset": preset.to_dict(), "algo": algo, "seed": seed, "backend": backend})
-    )
+def run_config(preset: Preset, algo: str, seed: int, backend: str) -> RunConfig:
+    """The run configuration that :func:`pamerge.train.train` records for this run (``config.json``)."""
+    return RunConfig(preset, algo, seed, backend)
 
 
-def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
+def run_state(run: RunSpec, config: RunConfig, episodes: int) -> str:
     """``"done"`` (policy.pt of ``episodes`` episodes), ``"resume"`` (a checkpoint.pt), or ``"new"``.
 
-    A folder written with another configuration or episode count raises ``ValueError`` saying what differs.
+    A folder written with another configuration (:meth:`RunConfig.differences
+    <pamerge.run_folder.RunConfig.differences>`, the rule ``train --resume`` applies) or episode count
+    raises ``ValueError`` saying what differs.
     """
-    cfg_path = run.folder / "config.json"
-    if not cfg_path.exists():
-        if (run.folder / "checkpoint.pt").exists() or (run.folder / "policy.pt").exists():
+    try:
+        found = read_config(run.folder)
+    except ValueError as err:
+        raise ValueError(f"{err}; move the folder away or choose another --out") from None
+    if found is None:
+        if (run.folder / CHECKPOINT).exists() or (run.folder / POLICY).exists():
             raise ValueError(
                 f"{run.folder} holds a run without config.json; move it away or choose another --out"
             )
         return "new"
-    try:
-        found = json.loads(cfg_path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(
-            f"{cfg_path} cannot be read ({err}); move the folder away or choose another --out"
-        ) from None
-    try:  # compare presets as Presets (as train --resume does): a field added since reads back at its default
-        found = {
-            **found,
-            "preset": json.loads(json.dumps(Preset.from_dict(found["preset"]).to_dict())),
-        }
-    except (KeyError, TypeError, ValueError):
-        pass  # not a readable preset: the differences below say what does not match
-    if found != config:
-        diffs = _differences(found, config)
+    diffs = config.differences(found)
+    if diffs:
         shown = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, a, b in diffs[:3]) + (
             " ..." if len(diffs) > 3 else ""
         )
@@ -139,7 +130,7 @@ def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
             f"{run.folder} was trained with another configuration ({shown}); use the same "
             f"--preset/--backend as before, or another --out"
         )
-    policy = run.folder / "policy.pt"
+    policy = run.folder / POLICY
     if policy.exists():
         done = int(load_checkpoint(policy).get("episodes", -1))
         if done != episodes:
@@ -148,35 +139,14 @@ def run_state(run: RunSpec, config: dict[str, Any], episodes: int) -> str:
                 f"use the same --episodes as before, or another --out"
             )
         return "done"
-    if (run.folder / "checkpoint.pt").exists():
-        done = int(load_checkpoint(run.folder / "checkpoint.pt")["episode"])
+    if (run.folder / CHECKPOINT).exists():
+        done = int(load_checkpoint(run.folder / CHECKPOINT)["episode"])
         if done > episodes:
             raise ValueError(
                 f"{run.folder} has already trained {done} episodes, the sweep asks for {episodes}"
             )
         return "resume"
     return "new"
-
-
-class _Absent:
-    def __repr__(self) -> str:
-        return "absent"
-
-
-_ABSENT = _Absent()
-
-
-def _differences(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
-    """``(dotted key, value in a, value in b)`` for every leaf where two JSON configs differ."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [
-            d
-            for k in sorted(set(a) | set(b), key=str)
-            for d in _differences(
-                a.get(k, _ABSENT), b.get(k, _ABSENT), f"{path}.{k}" if path else str(k)
-            )
-        ]
-    return [] if a == b else [(path, a, b)]
 
 
 def import_ray() -> Any:

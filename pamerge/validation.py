@@ -22,22 +22,36 @@ the rule asks for a low mean and no relapse, not for zero.
 
 from __future__ import annotations
 
-import csv
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pamerge.checkpoint import atomic_write
+from pamerge.checkpoint import save_checkpoint
 from pamerge.env import MergeEnv
+from pamerge.run_folder import (
+    BEST,
+    VALIDATION_COLUMNS,
+    RunConfig,
+    policy_payload,
+    read_csv,
+    write_csv,
+    write_validation,
+)
 from pamerge.runner import Actor, run_episode
+from pamerge.seeds import validation_seeds
+
+if TYPE_CHECKING:
+    from pamerge.qmix import QMixLearner
+    from pamerge.run_folder import Resumed
 
 __all__ = [
     "VALIDATION_COLUMNS",
     "BEST_RULE",
     "SETTLED_RULE",
+    "Validator",
     "validate",
     "better",
     "settled",
@@ -45,21 +59,8 @@ __all__ = [
     "read_csv",
 ]
 
-VALIDATION_COLUMNS = (
-    "episode",
-    "scenarios",
-    "reward",
-    "collisions",
-    "collision_free",
-    "mean_speed",
-    "mean_speed_ramp",
-    "fuel_g",
-    "arrivals",
-    "waiting_time",
-    "seconds",
-)
-"""Columns of ``validation.csv``: ``episode`` = training episodes done; the metrics are means over the
-validation scenarios; ``seconds`` = wall time of the check."""
+# VALIDATION_COLUMNS, read_csv and write_csv live in pamerge.run_folder (the run folder's layout); they
+# are importable from here too, as before.
 
 BEST_RULE = (
     "checks with mean speed below v_min rank last; then fewest validation collisions per episode, "
@@ -130,21 +131,66 @@ def settled(
     }
 
 
-def write_csv(path: Path, columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write ``rows`` under ``columns`` to ``path`` atomically (a crash leaves the old file)."""
+class Validator:
+    """The validation of one training run, for either schedule: :func:`validate` after the episodes
+    :meth:`due` says, one ``validation.csv`` row per check, and ``best.pt`` kept by :func:`better`.
 
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(columns))
-            w.writeheader()
-            w.writerows(rows)
+    The greedy policy shares the learner's utility network (so a check sees the weights of now) and
+    acts with ε = 0, drawing nothing from the run's generator: validating leaves the run unchanged.
+    ``rows`` and ``best`` continue those of ``resumed``, a resumed run.
+    """
 
-    atomic_write(path, write)
+    def __init__(
+        self,
+        folder: Path | str,
+        run: RunConfig,
+        env: MergeEnv,
+        learner: QMixLearner,
+        total: int,
+        resumed: Resumed | None = None,
+    ) -> None:
+        from pamerge.policies import QMIXPolicy
 
+        tc = run.preset.train
+        self.folder, self.run, self.env, self.learner, self.total = (
+            Path(folder),
+            run,
+            env,
+            learner,
+            total,
+        )
+        self.seeds = validation_seeds(tc.validation_episodes)
+        self.every, self.v_min = tc.validate_every, run.preset.scenario.v_min
+        self.rows: list[Mapping[str, Any]] = list(resumed.validation_rows) if resumed else []
+        self.best: dict[str, Any] | None = resumed.best if resumed else None
+        self.greedy = QMIXPolicy(learner.agent, run.algo, run.preset)  # puts the network in eval()
+        learner.agent.train()
 
-def read_csv(path: Path) -> list[dict[str, Any]]:
-    """The rows of a CSV written by :func:`write_csv` (strings), or ``[]`` if there is no file."""
-    if not path.exists():
-        return []
-    with open(path, newline="") as fh:
-        return [dict(r) for r in csv.DictReader(fh)]
+    def due(self, done: int) -> bool:
+        """Whether a check follows once ``done`` training episodes are done (and their updates)."""
+        return bool(self.seeds) and (done % self.every == 0 or done == self.total)
+
+    def check(self, done: int) -> dict[str, float]:
+        """Validate the weights of now after ``done`` episodes; write the row, and ``best.pt`` if better."""
+        row = validate(self.env, self.greedy, self.seeds, done)
+        self.learner.agent.train()
+        self.rows.append(row)
+        write_validation(self.folder, self.rows)
+        if better(row, self.best, self.v_min):
+            self.best = {
+                "episode": done,
+                "collisions": row["collisions"],
+                "reward": row["reward"],
+                "mean_speed": row["mean_speed"],
+            }
+            payload = policy_payload(
+                self.run,
+                self.learner.agent,
+                self.learner.mixer,
+                done,
+                "best",
+                rule=BEST_RULE,
+                validation=row,
+            )
+            save_checkpoint(self.folder / BEST, payload)
+        return row

@@ -87,7 +87,7 @@ def test_first_episode_is_the_sequential_one_when_no_update_falls_in_it(tmp_path
 @pytest.mark.slow
 def test_schedules_do_not_mix_on_resume(tmp_path, capsys):
     run = train(FAST, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
-    with pytest.raises(CheckpointError, match="different run configuration"):
+    with pytest.raises(CheckpointError, match="trained without --parallel; resume it without"):
         train(FAST, "pa-qmix", 0, run, episodes=2, resume=True, progress=False, parallel=True)
     out = tmp_path / "cli"
     assert (

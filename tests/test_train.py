@@ -11,7 +11,7 @@ import torch
 from pamerge.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pamerge.config import PRESETS, Preset, ScenarioConfig
 from pamerge.policies import load_policy
-from pamerge.qmix import QMixLearner
+from pamerge.qmix import QMixLearner, update_due
 from pamerge.train import CSV_COLUMNS, TrainingDiverged, train
 
 TINY = PRESETS["tiny"]
@@ -125,11 +125,34 @@ def test_truncated_and_tampered_checkpoints_are_refused(tmp_path):
 
 
 def test_resume_refuses_another_configuration(tmp_path):
+    # train() itself does every check the command line needs, before anything runs.
     run = train(FAST, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
-    with pytest.raises(CheckpointError, match="different run configuration"):
+    before = (run / "metrics.csv").read_text()
+    with pytest.raises(
+        CheckpointError, match=r"different run configuration \(seed: 0 there, 1 now\)"
+    ):
         train(FAST, "pa-qmix", 1, run, episodes=2, resume=True, progress=False)
+    changed = FAST.with_overrides(["model.history_norm=window", "train.lr=0.002"])
+    with pytest.raises(CheckpointError) as err:
+        train(changed, "pa-qmix", 0, run, episodes=2, resume=True, progress=False)
+    assert str(err.value) == (
+        f"--resume: the run in {run} was trained with a different 'test' preset; resume with the "
+        f"same options: --set model.history_norm=row --set train.lr={FAST.train.lr}"
+    )
+    with pytest.raises(CheckpointError, match="trained without --parallel; resume it without"):
+        train(FAST, "pa-qmix", 0, run, episodes=2, resume=True, progress=False, parallel=True)
     with pytest.raises(FileExistsError):
         train(FAST, "pa-qmix", 0, run, episodes=2, progress=False)
+    assert (run / "metrics.csv").read_text() == before  # nothing ran
+
+
+def test_the_update_condition_both_schedules_share():
+    tc = FAST.train  # an update every 2 steps once 16 transitions are stored
+    due = [t for t in range(1, 40) if update_due(t, t, tc)]
+    assert due == list(range(16, 40, 2))
+    assert not update_due(20, 15, tc) and update_due(20, 16, tc) and not update_due(21, 100, tc)
+    no_start = replace(tc, learning_starts=0)
+    assert update_due(2, 1, no_start) and not update_due(2, 0, no_start)  # at least one stored
 
 
 @pytest.mark.slow
@@ -146,7 +169,7 @@ def test_resume_accepts_a_checkpoint_written_before_a_config_field_existed(tmp_p
     ck = load_checkpoint(run / "checkpoint.pt")
     ck["config"]["preset"]["train"]["lr"] = 1.0
     save_checkpoint(run / "checkpoint.pt", ck)
-    with pytest.raises(CheckpointError, match="different run configuration"):
+    with pytest.raises(CheckpointError, match="different 'test' preset; .* --set train.lr=1.0$"):
         train(FAST, "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
 
 

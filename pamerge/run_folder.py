@@ -1,0 +1,543 @@
+"""The run folder: the one place that knows what a training run writes, and how it is read back.
+
+A run folder (``pamerge train --out DIR``) holds
+
+==========================  ==========================================================================
+file                        what
+==========================  ==========================================================================
+``config.json``             the run configuration (:class:`RunConfig`: preset, algo, seed, backend and,
+                            for a two-process run, ``"schedule": "parallel"``), written at the start
+``metrics.csv``             one row per training episode (:data:`METRICS_COLUMNS`)
+``validation.csv``          one row per validation check (:data:`VALIDATION_COLUMNS`)
+``checkpoint.pt``           the latest resumable state (:func:`checkpoint_payload`) ...
+``replay-e<k>.npz``         ... and the replay memory it names, both written atomically
+``best.pt``                 the policy of the best validation check so far (:func:`policy_payload`)
+``policy.pt``               the final policy, written at the end
+==========================  ==========================================================================
+
+Policies (``best.pt``, ``policy.pt``) hold weights only, for evaluation and recording; the file format
+(tags, checks, atomic writes) is :mod:`pamerge.checkpoint`'s. Reading the CSVs and the configuration
+needs no torch (:mod:`pamerge.plots` and :mod:`pamerge.analysis` read run folders without it).
+Training (:mod:`pamerge.train`, :mod:`pamerge.parallel`), resume, the command line and the sweep
+(:mod:`pamerge.sweep`) all compare configurations with :meth:`RunConfig.differences`, so a run is
+"the same run" by one rule.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import numpy as np
+
+from pamerge.checkpoint import CheckpointError, atomic_write, load_checkpoint, save_checkpoint
+from pamerge.config import Preset
+from pamerge.metrics import METRIC_NAMES
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from pamerge.replay import ReplayBuffer
+
+__all__ = [
+    "CONFIG",
+    "METRICS",
+    "VALIDATION",
+    "CHECKPOINT",
+    "BEST",
+    "POLICY",
+    "SEQUENTIAL",
+    "PARALLEL",
+    "SCHEDULES",
+    "METRICS_COLUMNS",
+    "VALIDATION_COLUMNS",
+    "Difference",
+    "RunConfig",
+    "Resumed",
+    "atomic_write",
+    "replay_name",
+    "read_config",
+    "write_config",
+    "read_csv",
+    "write_csv",
+    "read_table",
+    "read_metrics",
+    "read_validation",
+    "write_metrics",
+    "write_validation",
+    "episode_row",
+    "with_updates",
+    "policy_payload",
+    "checkpoint_payload",
+    "save_replay",
+    "load_replay",
+    "write_checkpoint",
+    "resume_from",
+]
+
+CONFIG, METRICS, VALIDATION = "config.json", "metrics.csv", "validation.csv"
+CHECKPOINT, BEST, POLICY = "checkpoint.pt", "best.pt", "policy.pt"
+
+SEQUENTIAL, PARALLEL = "sequential", "parallel"
+SCHEDULES = (SEQUENTIAL, PARALLEL)
+"""Training schedules: one process (:mod:`pamerge.train`) or acting and learning in two
+(:mod:`pamerge.parallel`). ``config.json`` records ``"schedule"`` only for the second."""
+
+METRICS_COLUMNS = (
+    "episode",
+    "episode_seed",
+    *METRIC_NAMES,
+    "attention_entropy_front",
+    "attention_entropy_opposite",
+    "epsilon",
+    "loss",
+    "updates",
+    "wall_time",
+)
+"""Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
+for VQMIX and for an encoder no decision of the episode used; ``wall_time`` in s since the run began."""
+
+VALIDATION_COLUMNS = (
+    "episode",
+    "scenarios",
+    "reward",
+    "collisions",
+    "collision_free",
+    "mean_speed",
+    "mean_speed_ramp",
+    "fuel_g",
+    "arrivals",
+    "waiting_time",
+    "seconds",
+)
+"""Columns of ``validation.csv``: ``episode`` = training episodes done; the metrics are means over the
+validation scenarios; ``seconds`` = wall time of the check."""
+
+
+def replay_name(episode: int) -> str:
+    """The replay file a checkpoint taken before episode ``episode`` (0-based) names."""
+    return f"replay-e{episode}.npz"
+
+
+# -- the run configuration -------------------------------------------------------------------------
+class Difference(NamedTuple):
+    """One leaf where a recorded configuration differs from another."""
+
+    key: str
+    """Dotted key, e.g. ``preset.model.d_model`` or ``seed``."""
+    recorded: Any
+    """The value in the folder (``absent`` if it has none)."""
+    now: Any
+    """The value asked for now."""
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "absent"
+
+
+_ABSENT = _Absent()
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What makes a training run the run it is: ``config.json``, and the ``config`` of its checkpoint."""
+
+    preset: Preset
+    algo: str
+    seed: int
+    backend: str
+    schedule: str = SEQUENTIAL
+    """:data:`SEQUENTIAL` or :data:`PARALLEL`."""
+
+    def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(
+                f"schedule = {self.schedule!r} is invalid: choose one of {list(SCHEDULES)}"
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as written (``config.json``, and ``checkpoint.pt``'s ``config``)."""
+        record: dict[str, Any] = {
+            "preset": self.preset.to_dict(),
+            "algo": self.algo,
+            "seed": self.seed,
+            "backend": self.backend,
+        }
+        if self.schedule != SEQUENTIAL:
+            record["schedule"] = self.schedule
+        return record
+
+    @classmethod
+    def from_json(cls, record: Mapping[str, Any]) -> RunConfig:
+        """Inverse of :meth:`to_json`; an incomplete or unreadable record raises ``ValueError``."""
+        try:
+            return cls(
+                Preset.from_dict(record["preset"]),
+                str(record["algo"]),
+                int(record["seed"]),
+                str(record["backend"]),
+                str(record.get("schedule", SEQUENTIAL)),
+            )
+        except (KeyError, TypeError, AttributeError) as err:
+            raise ValueError(f"not a run configuration ({type(err).__name__}: {err})") from None
+
+    def differences(self, recorded: Any) -> list[Difference]:
+        """Every leaf where ``recorded`` (a ``config.json`` or a checkpoint's ``config``) differs from this.
+
+        Presets compare as :class:`~pamerge.config.Preset` objects, so a field added to the configs after
+        the folder was written (read back at its default) is no difference, and a run started by an older
+        pamerge is still the same run; a missing ``schedule`` is the sequential one.
+        """
+        return _leaf_differences(_normalised(recorded), _normalised(self.to_json()))
+
+    def resume_problem(self, recorded: Any, folder: Path | str) -> str | None:
+        """Why the run in ``folder``, recorded as ``recorded``, cannot continue as this configuration
+        (one line naming the options that would rebuild it), or None if it can."""
+        diffs = self.differences(recorded)
+        if not diffs:
+            return None
+        fields = [d for d in diffs if d.key.count(".") >= 2 and d.key.startswith("preset.")]
+        if fields and _readable_preset(recorded):
+            base = self.preset.name.split("+")[0]
+            options = " ".join(
+                f"--set {d.key[len('preset.') :]}={_cli_value(d.recorded)}" for d in fields
+            )
+            return (
+                f"--resume: the run in {folder} was trained with a different {base!r} preset; "
+                f"resume with the same options: {options}"
+            )
+        if any(d.key == "schedule" for d in diffs):
+            was = "with" if self.schedule == SEQUENTIAL else "without"
+            return f"--resume: the run in {folder} was trained {was} --parallel; resume it {was} --parallel"
+        shown = ", ".join(f"{d.key}: {d.recorded!r} there, {d.now!r} now" for d in diffs[:3])
+        return (
+            f"{Path(folder) / CHECKPOINT} was written by a different run configuration ({shown}); "
+            f"resume with the same preset, algo, seed and backend"
+        )
+
+
+def _readable_preset(record: Any) -> bool:
+    """Whether ``record["preset"]`` rebuilds a :class:`~pamerge.config.Preset` (then ``--set`` can too)."""
+    try:
+        Preset.from_dict(record["preset"])
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return False
+    return True
+
+
+def _cli_value(value: Any) -> str:
+    """A recorded field value as ``--set`` takes it (lists comma-separated)."""
+    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+
+
+def _normalised(record: Any) -> Any:
+    """``record`` as JSON, with a readable preset rebuilt (defaults filled in) and the schedule named."""
+    record = json.loads(json.dumps(record))  # tuples -> lists, as in the file
+    if not isinstance(record, dict):
+        return record
+    record.setdefault("schedule", SEQUENTIAL)
+    if _readable_preset(record):
+        record["preset"] = json.loads(json.dumps(Preset.from_dict(record["preset"]).to_dict()))
+    # else: not a readable preset, and the leaves say what does not match
+    return record
+
+
+def _leaf_differences(a: Any, b: Any, path: str = "") -> list[Difference]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [
+            d
+            for k in sorted(set(a) | set(b), key=str)
+            for d in _leaf_differences(
+                a.get(k, _ABSENT), b.get(k, _ABSENT), f"{path}.{k}" if path else str(k)
+            )
+        ]
+    return [] if a == b else [Difference(path, a, b)]
+
+
+def read_config(folder: Path | str) -> dict[str, Any] | None:
+    """``folder/config.json`` as written, or None if there is none; ``ValueError`` if it cannot be read."""
+    path = Path(folder) / CONFIG
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} cannot be read ({err})") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path} cannot be read (not a JSON object)")
+    return record
+
+
+def write_config(folder: Path | str, run: RunConfig) -> None:
+    """Write ``folder/config.json`` (atomically)."""
+    text = json.dumps(run.to_json(), indent=2)
+    atomic_write(Path(folder) / CONFIG, lambda tmp: tmp.write_text(text))
+
+
+# -- the CSV files ---------------------------------------------------------------------------------
+def write_csv(path: Path | str, columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``rows`` under ``columns`` to ``path`` atomically (a crash leaves the old file)."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(columns))
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(path, write)
+
+
+def read_csv(path: Path | str) -> list[dict[str, Any]]:
+    """The rows of a CSV written by :func:`write_csv` (strings), or ``[]`` if there is no file."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return [dict(r) for r in csv.DictReader(fh)]
+
+
+def read_table(path: Path | str) -> dict[str, np.ndarray]:
+    """A CSV written by :func:`write_csv` as ``{column: (rows,) float array}``; empty cells and ``nan``
+    are NaN. A missing file raises ``FileNotFoundError``."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        columns = list(reader.fieldnames or [])
+    return {
+        k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows], dtype=float)
+        for k in columns
+    }
+
+
+def read_metrics(folder: Path | str) -> dict[str, np.ndarray]:
+    """A run folder's ``metrics.csv`` as ``{column: (E,) array}``."""
+    return read_table(Path(folder) / METRICS)
+
+
+def read_validation(folder: Path | str) -> dict[str, np.ndarray] | None:
+    """A run folder's ``validation.csv`` as ``{column: (C,) array}``, or None if it has no check."""
+    path = Path(folder) / VALIDATION
+    if not path.exists():
+        return None
+    table = read_table(path)
+    return table if table and len(next(iter(table.values()))) else None
+
+
+def write_metrics(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``folder/metrics.csv`` (atomically)."""
+    write_csv(Path(folder) / METRICS, METRICS_COLUMNS, rows)
+
+
+def write_validation(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``folder/validation.csv`` (atomically)."""
+    write_csv(Path(folder) / VALIDATION, VALIDATION_COLUMNS, rows)
+
+
+def episode_row(
+    episode: int,
+    episode_seed: int,
+    metrics: Mapping[str, Any],
+    attention: Mapping[str, float],
+    epsilon: float,
+    wall_time: float,
+) -> dict[str, Any]:
+    """One ``metrics.csv`` row without its updates (see :func:`with_updates`): the episode's metrics
+    (:meth:`MergeEnv.episode_metrics <pamerge.env.MergeEnv.episode_metrics>`), attention entropies,
+    exploration ε and ``wall_time`` (s since the run began, rounded to ms)."""
+    return {
+        "episode": episode,
+        "episode_seed": episode_seed,
+        **metrics,
+        **attention,
+        "epsilon": epsilon,
+        "wall_time": round(wall_time, 3),
+    }
+
+
+def with_updates(row: Mapping[str, Any], losses: Sequence[float]) -> dict[str, Any]:
+    """``row`` with the episode's updates: their mean ``loss`` (NaN for none) and their number."""
+    return {
+        **row,
+        "loss": float(np.mean(losses)) if losses else float("nan"),
+        "updates": len(losses),
+    }
+
+
+# -- the .pt files and the replay memory -----------------------------------------------------------
+def policy_payload(
+    run: RunConfig, agent: nn.Module, mixer: nn.Module, episodes: int, kind: str, **extra: Any
+) -> dict[str, Any]:
+    """What ``policy.pt`` (``kind="final"``) and ``best.pt`` (``kind="best"``) hold: the utility and mixer
+    weights, the preset and algorithm, and where they came from (``extra``: e.g. the validation row)."""
+    payload = {
+        "algo": run.algo,
+        "preset": run.preset.to_dict(),
+        "seed": run.seed,
+        "episodes": episodes,
+        "agent": agent.state_dict(),
+        "mixer": mixer.state_dict(),
+        "kind": kind,
+        **extra,
+    }
+    if run.schedule != SEQUENTIAL:
+        payload["schedule"] = run.schedule
+    return payload
+
+
+def checkpoint_payload(
+    run: RunConfig,
+    *,
+    episode: int,
+    total_steps: int,
+    agent: nn.Module,
+    mixer: nn.Module,
+    learner: dict[str, Any],
+    replay_file: str,
+    best: dict[str, Any] | None,
+    rng: np.random.Generator,
+    **extra: Any,
+) -> dict[str, Any]:
+    """What ``checkpoint.pt`` holds: enough to continue the run exactly before episode ``episode``.
+
+    ``learner`` is :meth:`QMixLearner.state_dict <pamerge.qmix.QMixLearner.state_dict>` (networks,
+    targets, optimiser); ``rng`` the run's exploration generator; the torch RNG state is taken here.
+    ``extra`` holds what a schedule adds (the two-process one: ``pending``, ``sampling_rng``).
+    """
+    import torch
+
+    return {
+        "algo": run.algo,
+        "preset": run.preset.to_dict(),
+        "config": run.to_json(),
+        "episode": episode,
+        "total_steps": total_steps,
+        "agent": agent.state_dict(),
+        "mixer": mixer.state_dict(),
+        "learner": learner,
+        "replay_file": replay_file,
+        "best": best,
+        "numpy_rng": json.dumps(rng.bit_generator.state),
+        "torch_rng": torch.get_rng_state(),
+        **extra,
+    }
+
+
+def save_replay(path: Path | str, replay: ReplayBuffer) -> None:
+    """Write ``replay`` to ``path`` atomically."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            replay.save(fh)
+
+    atomic_write(path, write)
+
+
+def load_replay(path: Path | str) -> ReplayBuffer:
+    """The replay memory saved beside a checkpoint; a missing or damaged file is a :class:`CheckpointError`."""
+    import zipfile
+    import zlib
+
+    from pamerge.replay import ReplayBuffer
+
+    try:
+        return ReplayBuffer.load(path)
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"replay file {path} (named by checkpoint.pt) is missing; the run cannot resume"
+        ) from None
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, KeyError, ValueError) as err:
+        raise CheckpointError(
+            f"replay file {path} is truncated or corrupted ({type(err).__name__}); "
+            f"the run cannot resume from it"
+        ) from None
+
+
+def write_checkpoint(folder: Path | str, payload: dict[str, Any]) -> None:
+    """Save ``folder/checkpoint.pt`` (atomically), then remove the replay files it no longer names.
+
+    The replay file ``payload["replay_file"]`` must be written first: a crash in between leaves the
+    previous checkpoint with its own replay file.
+    """
+    folder = Path(folder)
+    save_checkpoint(folder / CHECKPOINT, payload)
+    for old in folder.glob("replay-e*.npz"):
+        if old.name != payload["replay_file"]:
+            old.unlink()
+
+
+# -- resume ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Resumed:
+    """Where a resumed run continues from (see :func:`resume_from`)."""
+
+    checkpoint: dict[str, Any]
+    """The ``checkpoint.pt`` payload."""
+    replay_file: Path
+    """The replay memory it names (it exists)."""
+    rows: list[dict[str, Any]]
+    """``metrics.csv`` rows of the episodes complete at the checkpoint."""
+    validation_rows: list[dict[str, Any]]
+    """``validation.csv`` rows of the checks done by then."""
+    elapsed: float
+    """``wall_time`` (s) the run had reached: the clock continues from it."""
+
+    @property
+    def episode(self) -> int:
+        """The episode (0-based) the run continues with."""
+        return int(self.checkpoint["episode"])
+
+    @property
+    def total_steps(self) -> int:
+        """Env steps acted so far."""
+        return int(self.checkpoint["total_steps"])
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        """The best validation check so far (what ``best.pt`` holds), or None."""
+        return self.checkpoint.get("best")
+
+    def restore_rngs(self, rng: np.random.Generator) -> None:
+        """Put the exploration generator ``rng`` and torch's global RNG back where the checkpoint left them."""
+        import torch
+
+        rng.bit_generator.state = json.loads(self.checkpoint["numpy_rng"])
+        torch.set_rng_state(self.checkpoint["torch_rng"])
+
+
+def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
+    """The state the run ``run`` in ``folder`` continues from, checked before anything runs.
+
+    ``checkpoint.pt`` must be readable and written by the same configuration (else
+    :class:`~pamerge.checkpoint.CheckpointError` naming the options that would rebuild it), the run must
+    not be past ``total`` episodes (``ValueError``), and the replay file must exist.
+    """
+    folder = Path(folder)
+    ck = load_checkpoint(folder / CHECKPOINT)
+    problem = run.resume_problem(ck.get("config"), folder)
+    if problem:
+        raise CheckpointError(problem)
+    if total < int(ck["episode"]):
+        raise ValueError(
+            f"episodes = {total} is invalid: the run in {folder} has already done {ck['episode']} "
+            f"episodes; --episodes is the total, so give at least {ck['episode']}"
+        )
+    replay_file = folder / ck["replay_file"]
+    if not replay_file.is_file():
+        raise CheckpointError(
+            f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot resume"
+        )
+    # A two-process checkpoint may hold an acted episode whose updates (and row) are not done yet.
+    pending = ck.get("pending")
+    done = int(ck["episode"]) - (1 if pending else 0)  # episodes whose row and updates are complete
+    rows = [r for r in read_csv(folder / METRICS) if int(r["episode"]) < done]
+    checks = [r for r in read_csv(folder / VALIDATION) if int(r["episode"]) <= done]
+    if pending:
+        elapsed = float(pending["row"]["wall_time"])
+    else:
+        elapsed = float(rows[-1]["wall_time"]) if rows else 0.0
+    return Resumed(ck, replay_file, rows, checks, elapsed)

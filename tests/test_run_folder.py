@@ -1,0 +1,168 @@
+"""The run folder's layout (pamerge.run_folder): the configuration record and its one "same run" rule,
+the CSVs, the checkpoint files and the resume checks. No simulation runs here; training writes and
+resumes real folders in test_train.py and test_parallel.py."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pamerge.checkpoint import CheckpointError
+from pamerge.config import PRESETS
+from pamerge.run_folder import (
+    METRICS_COLUMNS,
+    VALIDATION_COLUMNS,
+    RunConfig,
+    checkpoint_payload,
+    episode_row,
+    read_config,
+    read_csv,
+    read_metrics,
+    read_validation,
+    resume_from,
+    with_updates,
+    write_checkpoint,
+    write_config,
+    write_csv,
+    write_metrics,
+)
+
+TINY = PRESETS["tiny"]
+RUN = RunConfig(TINY, "pa-qmix", 3, "sumo")
+
+
+def test_the_record_is_config_json_and_reads_back(tmp_path):
+    write_config(tmp_path, RUN)
+    text = (tmp_path / "config.json").read_text()
+    assert json.loads(text) == json.loads(
+        json.dumps({"preset": TINY.to_dict(), "algo": "pa-qmix", "seed": 3, "backend": "sumo"})
+    )  # the format runs have always had: no "schedule" for a sequential run
+    assert RunConfig.from_json(read_config(tmp_path)) == RUN
+    parallel = RunConfig(TINY, "pa-qmix", 3, "sumo", "parallel")
+    assert parallel.to_json()["schedule"] == "parallel"
+    assert read_config(tmp_path / "nowhere") is None
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="config.json cannot be read"):
+        read_config(tmp_path)
+    with pytest.raises(ValueError, match="schedule = 'both' is invalid"):
+        RunConfig(TINY, "pa-qmix", 3, "sumo", "both")
+
+
+def test_differences_compare_presets_as_presets():
+    recorded = json.loads(json.dumps(RUN.to_json()))
+    assert RUN.differences(recorded) == []
+    del recorded["preset"]["model"]["positional_encoding"]  # written before the field existed
+    assert RUN.differences(recorded) == []
+    recorded["preset"]["model"]["d_model"] = 32
+    recorded["seed"] = 4
+    assert [tuple(d) for d in RUN.differences(recorded)] == [
+        ("preset.model.d_model", 32, 16),
+        ("seed", 4, 3),
+    ]
+    assert [
+        d.key for d in RunConfig(TINY, "pa-qmix", 3, "sumo", "parallel").differences(RUN.to_json())
+    ] == ["schedule"]
+
+
+def test_resume_problem_names_what_would_rebuild_the_run(tmp_path):
+    recorded = RUN.to_json()
+    assert RUN.resume_problem(recorded, tmp_path) is None
+    changed = RunConfig(
+        TINY.with_overrides(["model.history_features=relative"]), "pa-qmix", 3, "sumo"
+    )
+    assert changed.resume_problem(recorded, tmp_path) == (
+        f"--resume: the run in {tmp_path} was trained with a different 'tiny' preset; resume with "
+        f"the same options: --set model.history_features=absolute"
+    )
+    scaled = RunConfig(TINY.with_overrides(["model.feature_scale=1,1,1,1"]), "pa-qmix", 3, "sumo")
+    assert "--set model.feature_scale=0.01,0.1,0.1,0.2" in scaled.resume_problem(recorded, tmp_path)
+    parallel = RunConfig(TINY, "pa-qmix", 3, "sumo", "parallel")
+    assert parallel.resume_problem(recorded, tmp_path).endswith(
+        "was trained without --parallel; resume it without --parallel"
+    )
+    assert RUN.resume_problem(parallel.to_json(), tmp_path).endswith(
+        "was trained with --parallel; resume it with --parallel"
+    )
+    other = RunConfig(TINY, "vqmix", 3, "sumo").resume_problem(recorded, tmp_path)
+    assert "different run configuration (algo: 'pa-qmix' there, 'vqmix' now)" in other
+    assert "different run configuration" in RUN.resume_problem(None, tmp_path)
+
+
+def test_csv_files_round_trip_and_read_as_arrays(tmp_path):
+    row = with_updates(
+        episode_row(
+            0, 17, {"reward": 1.5}, {"attention_entropy_front": float("nan")}, 0.9, 1.23456
+        ),
+        [1.0, 2.0],
+    )
+    assert row["wall_time"] == 1.235 and row["loss"] == 1.5 and row["updates"] == 2
+    assert np.isnan(with_updates(row, [])["loss"]) and with_updates(row, [])["updates"] == 0
+    full = {c: row.get(c, "") for c in METRICS_COLUMNS}
+    write_metrics(tmp_path, [full, {**full, "episode": 1}])
+    assert [r["episode"] for r in read_csv(tmp_path / "metrics.csv")] == ["0", "1"]
+    table = read_metrics(tmp_path)
+    assert list(table) == list(METRICS_COLUMNS)
+    assert (
+        table["episode"].tolist() == [0.0, 1.0] and np.isnan(table["attention_entropy_front"]).all()
+    )
+    assert np.isnan(table["collisions"]).all()  # an empty cell reads as NaN
+    assert read_csv(tmp_path / "none.csv") == [] and read_validation(tmp_path) is None
+    write_csv(tmp_path / "validation.csv", VALIDATION_COLUMNS, [])
+    assert read_validation(tmp_path) is None  # a header and no check yet
+
+
+def _checkpoint(folder, run, episode=2, **extra):
+    net = torch.nn.Linear(2, 2)
+    replay = f"replay-e{episode}.npz"
+    (folder / replay).write_bytes(b"")
+    payload = checkpoint_payload(
+        run,
+        episode=episode,
+        total_steps=40,
+        agent=net,
+        mixer=net,
+        learner={},
+        replay_file=replay,
+        best=None,
+        rng=np.random.default_rng(0),
+        **extra,
+    )
+    write_checkpoint(folder, payload)
+
+
+def test_resume_checks_the_folder_before_anything_runs(tmp_path):
+    (tmp_path / "replay-e1.npz").write_bytes(b"old")
+    _checkpoint(tmp_path, RUN)
+    assert sorted(p.name for p in tmp_path.glob("replay-e*")) == ["replay-e2.npz"]  # old one pruned
+    rows = [{"episode": e, "wall_time": 10.0 * e} for e in range(3)]
+    write_csv(tmp_path / "metrics.csv", ("episode", "wall_time"), rows)
+    write_csv(tmp_path / "validation.csv", ("episode",), [{"episode": 2}, {"episode": 3}])
+    resumed = resume_from(tmp_path, RUN, 5)
+    assert resumed.episode == 2 and resumed.total_steps == 40 and resumed.best is None
+    assert [r["episode"] for r in resumed.rows] == ["0", "1"] and resumed.elapsed == 10.0
+    assert [r["episode"] for r in resumed.validation_rows] == ["2"]
+    rng = np.random.default_rng(99)
+    resumed.restore_rngs(rng)
+    assert rng.random() == np.random.default_rng(0).random()
+    with pytest.raises(ValueError, match="episodes = 1 is invalid: .* already done 2 episodes"):
+        resume_from(tmp_path, RUN, 1)
+    with pytest.raises(CheckpointError, match="different run configuration"):
+        resume_from(tmp_path, RunConfig(TINY, "pa-qmix", 4, "sumo"), 5)
+    (tmp_path / "replay-e2.npz").unlink()
+    with pytest.raises(CheckpointError, match="replay-e2.npz .named by checkpoint.pt. is missing"):
+        resume_from(tmp_path, RUN, 5)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        resume_from(tmp_path / "empty", RUN, 5)
+
+
+def test_a_pending_episode_is_not_yet_a_row(tmp_path):
+    # A two-process checkpoint holds the acted episode whose updates are still to come.
+    parallel = RunConfig(TINY, "pa-qmix", 3, "sumo", "parallel")
+    pending = {"episode": 1, "row": {"episode": 1, "wall_time": 12.5}}
+    _checkpoint(tmp_path, parallel, pending=pending, sampling_rng="{}")
+    write_csv(tmp_path / "metrics.csv", ("episode", "wall_time"), [{"episode": 0, "wall_time": 5}])
+    resumed = resume_from(tmp_path, parallel, 4)
+    assert [r["episode"] for r in resumed.rows] == ["0"] and resumed.elapsed == 12.5
