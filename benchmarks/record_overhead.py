@@ -38,6 +38,7 @@ import torch
 
 from pamerge.benchtools import best_of, table
 from pamerge.config import PRESETS, ScenarioConfig
+from pamerge.decision import Decision
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
 from pamerge.policies import QMIXPolicy, load_policy
@@ -58,15 +59,10 @@ class KeepSpeed:
     def __init__(self, inner: QMIXPolicy) -> None:
         self.inner, self.name, self.agent = inner, inner.name, inner.agent
 
-    @property
-    def last_q(self):  # type: ignore[no-untyped-def]
-        """The inner policy's Q-values of the last call, ``(N, A)``."""
-        return self.inner.last_q
-
-    def act(self, state: SlotState) -> np.ndarray:
-        """Compute what the policy would do, then return "keep the speed" for every agent."""
-        self.inner.act(state)
-        return np.where(state.acting, KEEP_SPEED, -1)
+    def act(self, state: SlotState) -> Decision:
+        """What the policy decided (its Q-values and attention), with "keep the speed" for every agent."""
+        decided = self.inner.act(state)
+        return Decision(np.where(state.acting, KEEP_SPEED, -1), decided.q, decided.attention)
 
 
 @dataclass(frozen=True)

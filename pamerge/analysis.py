@@ -1,7 +1,8 @@
 """What the temporal attention attends to: focus metrics over attention weights.
 
-Every function takes attention weights shaped ``(..., H, T, T)`` [head, query, key], as
-:attr:`pamerge.nn.AgentQNetwork.last_attention` gives them per encoder (``"front"``, ``"opposite"``):
+Every function takes attention weights shaped ``(..., H, T, T)`` [head, query, key], as a learned
+policy's :attr:`Decision.attention <pamerge.decision.Decision.attention>` (or the network's
+:attr:`~pamerge.nn.AgentQNetwork.last_attention`) gives them per encoder (``"front"``, ``"opposite"``):
 each query row is a distribution over the ``T = w + 1`` past steps of a neighbour's history, keys
 oldest first (key ``T - 1`` is the newest step, "now").
 
@@ -30,11 +31,11 @@ For the input-representation experiments (notebook 09), :func:`experiment_table`
 from ``metrics.csv`` and, given a ``pamerge evaluate`` JSON, held-out collisions and speed;
 :func:`experiment_markdown` prints it as a table.
 
-In an episode loop (the network's forward pass in ``policy.act`` fills ``last_attention``)::
+In an episode loop (a learned policy's decision carries the attention weights it was taken with)::
 
     acc = EpisodeAttention()
     for step in rollout(env, policy, seed):
-        acc.add(policy.agent.last_attention, neighbour_masks(step.state))
+        acc.add(step.decision.attention, neighbour_masks(step.state))
     row.update(acc.result())    # {"attention_entropy_front": ..., "attention_entropy_opposite": ...}
 """
 
@@ -206,11 +207,11 @@ def neighbour_masks(state: SlotState) -> dict[str, np.ndarray]:
 class EpisodeAttention:
     """Accumulates one episode's attention into ``attention_entropy_front`` / ``_opposite``.
 
-    Call :meth:`add` after each decision with the network's ``last_attention`` (``{"front": (N, H, T, T),
-    "opposite": ...}``, torch or numpy) and the ``(N,)`` masks of the agents that had a front / an
-    opposite neighbour (:func:`neighbour_masks` of the state the decision was taken in); :meth:`result`
-    gives the mean relative entropy (over heads and the masked decisions) per encoder, NaN for an
-    encoder no decision used. Memory stays O(1) over the episode.
+    Call :meth:`add` after each decision with its attention weights (``step.decision.attention``:
+    ``{"front": (N, H, T, T), "opposite": ...}``, numpy or torch) and the ``(N,)`` masks of the agents
+    that had a front / an opposite neighbour (:func:`neighbour_masks` of the state the decision was
+    taken in); :meth:`result` gives the mean relative entropy (over heads and the masked decisions) per
+    encoder, NaN for an encoder no decision used. Memory stays O(1) over the episode.
     """
 
     def __init__(self) -> None:
@@ -218,7 +219,7 @@ class EpisodeAttention:
         self._count = {enc: 0 for enc in ENCODERS}
 
     def add(self, attention: Mapping[str, Any] | None, masks: Mapping[str, Any]) -> None:
-        """Add one decision step: ``attention`` as ``last_attention`` gives it (None, e.g. VQMIX: ignored)."""
+        """Add one decision step: ``attention`` as a decision holds it (None, e.g. VQMIX: ignored)."""
         if attention is None:
             return
         for enc in ENCODERS:
@@ -252,7 +253,7 @@ def episode_attention_entropy(
     """One episode's ``{"attention_entropy_front", "attention_entropy_opposite"}`` (see :class:`EpisodeAttention`).
 
     Args:
-        attention: per decision step, the network's ``last_attention`` dict (``(N, H, T, T)`` per encoder).
+        attention: per decision step, the decision's attention dict (``(N, H, T, T)`` per encoder).
         front: per step, the ``(N,)`` bool mask of the deciding agents that had a front vehicle.
         opposite: per step, the same for an opposite vehicle.
     """

@@ -319,9 +319,7 @@ def train_parallel(
             focus = EpisodeAttention()
             n_updates, j = 0, -1
             for step in rollout(env, actor, ep_seed):
-                focus.add(
-                    learner.agent.last_attention, neighbour_masks(step.state)
-                )  # of this decision
+                focus.add(step.decision.attention, neighbour_masks(step.state))
                 j = local.add_step(k, step, j)
                 total_steps += 1
                 # The learner will hold every step acted so far: the sequential loop's count of stored

@@ -1,12 +1,13 @@
 """Policies that drive a :class:`~pamerge.env.MergeEnv`: learned (PA-QMIX, VQMIX), IDM baselines and random.
 
-A policy has a ``name``, the env ``controller`` it needs (``"rl"``: it sends actions; ``"idm"``: SUMO or
-highway-env drives), ``act(state) -> (N,) action indices`` from the slot-indexed
-:class:`~pamerge.state.SlotState` it decides in (-1 = no command; ``None`` when the simulator
-drives) and ``scenario(cfg)``, the scenario its env must run (the same ``cfg`` except for ``idm-fast``);
-:func:`make_env` builds that env. :func:`pamerge.runner.rollout` runs an episode with one. Learned
-policies act greedily (ε = 0) on each agent's own information state only: the mixer is not needed at
-execution (paper, IGM).
+Every policy follows :class:`pamerge.decision.Policy` (re-exported here): a ``name``, the env
+``controller`` it needs (``"rl"``: it sends actions; ``"idm"``: SUMO or highway-env drives),
+``act(state) -> Decision`` from the slot-indexed :class:`~pamerge.state.SlotState` it decides in (the
+``(N,)`` action indices, -1 = no command, ``None`` when the simulator drives; a learned policy adds its
+Q-values and attention) and ``scenario(cfg)``, the scenario its env must run (the same ``cfg`` except for
+``idm-fast``); :func:`env_for` builds that env. :func:`pamerge.runner.rollout` runs an episode with one.
+Learned policies act greedily (ε = 0) on each agent's own information state only: the mixer is not
+needed at execution (paper, IGM).
 
 The three IDM baselines, named for what they model (all on the same scenarios as the learned policies):
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,12 +31,14 @@ import torch
 from pamerge.algorithms import ALGOS, get_algorithm
 from pamerge.checkpoint import load_checkpoint
 from pamerge.config import ACCELERATIONS, Preset, RewardWeights, ScenarioConfig, obs_dim_for
+from pamerge.decision import Decision, Policy
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
 from pamerge.sim import IDM_PARAMS, DriverParams
 from pamerge.state import SlotState
 
 __all__ = [
+    "Decision",
     "Policy",
     "QMIXPolicy",
     "IDMPolicy",
@@ -43,6 +46,7 @@ __all__ = [
     "RandomPolicy",
     "load_policy",
     "make_policy",
+    "env_for",
     "make_env",
     "idm_acceleration",
     "POLICY_NAMES",
@@ -53,21 +57,6 @@ BASELINES = ("idm", "idm-blind", "idm-fast", "random")
 """The policies that need no checkpoint."""
 
 POLICY_NAMES = (*ALGOS, *BASELINES)
-
-
-class Policy(Protocol):
-    """What evaluation and recording need from a policy."""
-
-    name: str
-    controller: str
-
-    def act(self, state: SlotState) -> np.ndarray | None:
-        """``(N,)`` action indices for the agents of ``state`` (-1: none), or None (IDM drives)."""
-        ...
-
-    def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
-        """The scenario this policy's env runs, given the evaluation's ``cfg``."""
-        ...
 
 
 class _SameScenario:
@@ -83,20 +72,22 @@ class QMIXPolicy(_SameScenario):
 
     def __init__(self, agent: AgentQNetwork, name: str, preset: Preset) -> None:
         self.agent, self.name, self.preset = agent.eval(), name, preset
-        self.last_q: np.ndarray | None = None  # (N, A) values of the last call, for recordings
+        self.last_q: np.ndarray | None = None
+        """``(N, A)`` values of the last call; kept for one release: read ``Decision.q`` instead."""
 
     @torch.no_grad()
-    def act(self, state: SlotState) -> np.ndarray:
-        """argmax_a Q_i(o_i, a) for every agent in the network (-1 for the other slots)."""
+    def act(self, state: SlotState) -> Decision:
+        """argmax_a Q_i(o_i, a) for every agent in the network (-1 for the other slots), with the
+        values ``(N, A)`` and the attention weights of the decision."""
         if state.obs.shape[-1] != obs_dim_for(self.agent.window):
             raise ValueError(
                 f"the policy was trained with w = {self.agent.window} (information states of "
                 f"{obs_dim_for(self.agent.window)} numbers) but the env gives {state.obs.shape[-1]}"
             )
-        self.last_q = self.agent.decide(
-            torch.from_numpy(state.obs)
-        ).numpy()  # (N, A), = agent(obs) bit for bit
-        return np.where(state.acting, self.last_q.argmax(-1), -1)
+        q, att = self.agent.decide_with_attention(torch.from_numpy(state.obs))
+        self.last_q = q = q.numpy()  # (N, A), = agent(obs) bit for bit
+        attention = None if att is None else {k: v.numpy() for k, v in att.items()}
+        return Decision(np.where(state.acting, q.argmax(-1), -1), q, attention)
 
 
 class IDMPolicy:
@@ -112,9 +103,9 @@ class IDMPolicy:
         self.fast = bool(fast)
         self.name = "idm-fast" if self.fast else "idm"
 
-    def act(self, state: SlotState) -> None:
+    def act(self, state: SlotState) -> Decision:
         """No actions: the simulator drives."""
-        return None
+        return Decision(None)
 
     def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
         """``cfg``, for ``idm-fast`` with the IDM's desired speed raised to ``v_max``."""
@@ -171,7 +162,7 @@ class BlindIDMPolicy(_SameScenario):
         self.params = params
         self._acc = np.asarray(self.cfg.accelerations, dtype=float)  # (A,) m/s^2
 
-    def act(self, state: SlotState) -> np.ndarray:
+    def act(self, state: SlotState) -> Decision:
         """The action nearest to each agent's front-vehicle-only IDM acceleration (-1 for non-agents)."""
         cfg, frame, front = self.cfg, state.frame, state.front  # (N, 4), (N,)
         has_front = front >= 0
@@ -185,7 +176,7 @@ class BlindIDMPolicy(_SameScenario):
             v, gap, np.where(has_front, frame[f, 2], v), cfg.v_desired, self.params
         )
         nearest = np.argmin(np.abs(acc[:, None] - self._acc[None, :]), axis=1)  # (N,)
-        return np.where(state.acting, nearest, -1)
+        return Decision(np.where(state.acting, nearest, -1))
 
 
 class RandomPolicy(_SameScenario):
@@ -198,11 +189,11 @@ class RandomPolicy(_SameScenario):
         self.rng = np.random.default_rng(seed)
         self.n_actions = n_actions
 
-    def act(self, state: SlotState) -> np.ndarray:
+    def act(self, state: SlotState) -> Decision:
         """A uniform action for every agent (drawn in ``state.agents`` order)."""
         out = np.full(len(state.alive), -1, dtype=np.int64)
         out[state.slots] = self.rng.integers(0, self.n_actions, size=len(state.slots))
-        return out
+        return Decision(out)
 
 
 def load_policy(path: Path | str) -> QMIXPolicy:
@@ -249,7 +240,7 @@ def make_policy(
     return policy
 
 
-def make_env(
+def env_for(
     policy: Policy,
     scenario: ScenarioConfig,
     reward: RewardWeights | None = None,
@@ -257,7 +248,17 @@ def make_env(
     **kwargs: Any,
 ) -> MergeEnv:
     """The :class:`~pamerge.env.MergeEnv` ``policy`` runs in: its controller, on ``policy.scenario(scenario)``
-    (``kwargs`` go to ``MergeEnv``)."""
+    (``scenario`` itself for a policy without that method); ``kwargs`` go to ``MergeEnv``."""
+    own = getattr(policy, "scenario", None)
     return MergeEnv(
-        policy.scenario(scenario), reward, backend, controller=policy.controller, **kwargs
+        own(scenario) if own is not None else scenario,
+        reward,
+        backend,
+        controller=policy.controller,
+        **kwargs,
     )
+
+
+make_env = env_for
+""":func:`env_for` under its former name (kept for one release). :func:`pamerge.make_env` is the one
+that builds an env from a backend and a preset name."""

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from pamerge.config import ModelConfig, ScenarioConfig, TrainConfig
+from pamerge.decision import Decision
 from pamerge.nn import AgentQNetwork, QMixer
 from pamerge.replay import Batch
 
@@ -122,9 +123,13 @@ class EpsilonGreedyActor:
     ) -> None:
         self.learner, self.rng, self.epsilon = learner, rng, epsilon
 
-    def act(self, state: Any) -> np.ndarray:
-        """``(N,)`` actions for ``state`` (a :class:`~pamerge.state.SlotState`), -1 where absent."""
-        return epsilon_greedy(self.learner.q_values(state.obs), state.alive, self.epsilon, self.rng)
+    def act(self, state: Any) -> Decision:
+        """``(N,)`` actions for ``state`` (a :class:`~pamerge.state.SlotState`), -1 where absent, with
+        the online values ``(N, A)`` and attention they were chosen from."""
+        q, att = self.learner.agent.decide_with_attention(torch.from_numpy(state.obs))
+        q = q.numpy()  # (N, A), = learner.q_values(state.obs) bit for bit
+        attention = None if att is None else {k: v.numpy() for k, v in att.items()}
+        return Decision(epsilon_greedy(q, state.alive, self.epsilon, self.rng), q, attention)
 
 
 class QMixLearner:

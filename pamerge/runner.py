@@ -1,57 +1,57 @@
 """The one episode loop: reset, act, step, until the env says the episode is over.
 
 Training, evaluation, recording, the benchmarks, the tests and the notebooks all run episodes through
-:func:`rollout`, so there is one place where an episode starts, where a policy is asked for actions
+:func:`rollout`, so there is one place where an episode starts, where a policy is asked what to do
 and where the end is detected (by the env: :attr:`SlotState.done <pamerge.state.SlotState.done>`)::
 
     for step in rollout(env, policy, seed):
         step.state      # SlotState the decision was taken in (step.state.obs: (N, obs_dim))
-        step.actions    # (N,) action indices, -1 for none (None when the simulator drives: IDM)
+        step.decision   # what the policy decided: .actions (N,), and .q / .attention if it has them
+        step.actions    # = step.decision.actions: (N,) indices, -1 for none (None when IDM drives)
         step.next       # SlotState that followed: reward, terms, terminated, truncated, ...
 
 A policy is anything with ``controller`` (``"rl"`` or ``"idm"``, the env's controller it needs) and
-``act(state: SlotState) -> (N,) int array | None`` (see :mod:`pamerge.policies`).
+``act(state: SlotState) -> Decision`` (:class:`pamerge.decision.Policy`; a bare ``(N,)`` array or None
+is read as ``Decision(actions)``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from pamerge.decision import Decision, Policy
 from pamerge.env import MergeEnv
 from pamerge.state import SlotState
 
-__all__ = ["Actor", "Step", "rollout", "run_episode"]
+__all__ = ["Actor", "Decision", "Policy", "Step", "rollout", "run_episode"]
 
-
-class Actor(Protocol):
-    """What :func:`rollout` needs from a policy."""
-
-    controller: str
-    """``"rl"`` (it sends actions) or ``"idm"`` (the simulator drives every vehicle)."""
-
-    def act(self, state: SlotState) -> np.ndarray | None:
-        """``(N,)`` action indices for the slots in ``state.agents`` (others ignored; -1 = none)."""
-        ...
+Actor = Policy
+"""The policy protocol under its former name here (kept for one release): :class:`pamerge.decision.Policy`."""
 
 
 @dataclass(frozen=True, eq=False)
 class Step:
-    """One decision and its outcome."""
+    """One decision and its outcome: the transition ``state -> next``."""
 
     state: SlotState
     """Where the decision was taken."""
-    actions: np.ndarray | None
-    """``(N,)`` int64 action index per slot (-1: none), or None when the simulator drives (IDM)."""
+    decision: Decision
+    """What the policy decided: the actions, and its Q-values and attention where it has them."""
     next: SlotState
     """What followed: the next state, the reward r(t) and its terms, the episode end."""
 
+    @property
+    def actions(self) -> np.ndarray | None:
+        """``(N,)`` int64 action index per slot (-1: none), or None when the simulator drives (IDM)."""
+        return self.decision.actions
+
 
 def rollout(
-    env: MergeEnv, policy: Actor, seed: int, *, options: dict[str, Any] | None = None
+    env: MergeEnv, policy: Policy, seed: int, *, options: dict[str, Any] | None = None
 ) -> Iterator[Step]:
     """Run one episode of ``policy`` on scenario ``seed`` and yield its steps in order.
 
@@ -67,17 +67,15 @@ def rollout(
     env.reset(seed=seed, options=options)
     state = env.last_state
     while not state.done:
-        actions = policy.act(state)
-        if actions is not None:
-            actions = np.asarray(actions, dtype=np.int64)
-        nxt = env.step_slots(actions)
-        yield Step(state, actions, nxt)
+        decision = Decision.of(policy.act(state))
+        nxt = env.step_slots(decision.actions)
+        yield Step(state, decision, nxt)
         state = nxt
 
 
 def run_episode(
     env: MergeEnv,
-    policy: Actor,
+    policy: Policy,
     seed: int,
     *,
     options: dict[str, Any] | None = None,

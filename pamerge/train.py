@@ -175,9 +175,7 @@ def _train_sequential(
             focus = EpisodeAttention()
             j = -1
             for step in rollout(env, actor, ep_seed):
-                focus.add(
-                    learner.agent.last_attention, neighbour_masks(step.state)
-                )  # of this decision
+                focus.add(step.decision.attention, neighbour_masks(step.state))
                 # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
                 j = replay.add_step(ep, step, j)
                 total_steps += 1

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pamerge.checkpoint import save_checkpoint
+from pamerge.decision import Policy
 from pamerge.env import MergeEnv
 from pamerge.run_folder import (
     BEST,
@@ -40,7 +41,7 @@ from pamerge.run_folder import (
     write_csv,
     write_validation,
 )
-from pamerge.runner import Actor, run_episode
+from pamerge.runner import run_episode
 from pamerge.seeds import validation_seeds
 
 if TYPE_CHECKING:
@@ -69,7 +70,7 @@ BEST_RULE = (
 """How ``best.pt`` is chosen (also stored in it)."""
 
 
-def validate(env: MergeEnv, policy: Actor, seeds: Sequence[int], episode: int) -> dict[str, float]:
+def validate(env: MergeEnv, policy: Policy, seeds: Sequence[int], episode: int) -> dict[str, float]:
     """Run ``policy`` once on each scenario of ``seeds``; one ``validation.csv`` row (means over them)."""
     start = time.perf_counter()
     runs = [run_episode(env, policy, s) for s in seeds]

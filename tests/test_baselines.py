@@ -76,9 +76,9 @@ def test_blind_idm_acts_on_the_front_vehicle_only():
         env.reset(seed=1_000_000_005)
         state = env.last_state
         for _ in range(120):  # drive into the merge, where fronts and opposites exist
-            state = env.step_slots(policy.act(state))
+            state = env.step_slots(policy.act(state).actions)
         assert (state.front[state.slots] >= 0).any() and (state.opposite[state.slots] >= 0).any()
-        acts = policy.act(state)
+        acts = policy.act(state).actions
         i = next(int(k) for k in state.slots if state.front[k] >= 0)
         f = state.front[i]
         gap = np.linalg.norm(state.frame[f, :2] - state.frame[i, :2]) - cfg.vehicle_length

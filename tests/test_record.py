@@ -83,7 +83,7 @@ def _plain_episode(policy, controller: str) -> dict:
     agents, vehicles, rewards = set(env.agents), set(env.agents), []
     while env.agents:  # the PettingZoo API, not the runner the recorder uses
         agents |= set(env.agents)
-        acts = policy.act(env.last_state)
+        acts = policy.act(env.last_state).actions
         _, r, _, _, _ = env.step(
             {} if acts is None else {a: int(acts[env.slot(a)]) for a in env.agents}
         )

@@ -204,3 +204,36 @@ def test_merge_env_accepts_a_ready_simulator():
         env.close()
     with pytest.raises(ValueError, match="simulator.cfg differs"):
         MergeEnv(ScenarioConfig(n_vehicles=3), simulator=make_simulator(TINY, "highway"))
+
+
+def test_a_step_carries_what_the_policy_decided(env):
+    """The runner hands the policy's Decision on: a learned policy's actions, Q-values and attention
+    are those of its network on the state's information states; a bare array is Decision(actions)."""
+    import torch
+
+    from pamerge.decision import Decision
+    from pamerge.nn import AgentQNetwork
+    from pamerge.policies import QMIXPolicy
+
+    preset = PRESETS["tiny"]
+    torch.manual_seed(0)
+    net = AgentQNetwork(preset.model, TINY.window, TINY.n_actions)
+    policy = QMIXPolicy(net, "pa-qmix", preset)
+    steps = list(rollout(env, policy, 2))
+    assert steps
+    for step in steps[:5]:
+        d = step.decision
+        q = net(torch.from_numpy(step.state.obs)).detach().numpy()  # (N, A): the eager forward
+        np.testing.assert_array_equal(d.q, q)
+        np.testing.assert_array_equal(d.actions, np.where(step.state.acting, q.argmax(-1), -1))
+        assert d.actions.dtype == np.int64 and step.actions is d.actions
+        for enc in ("front", "opposite"):
+            np.testing.assert_array_equal(d.attention[enc], net.last_attention[enc].numpy())
+            assert d.attention[enc].shape == (TINY.n_vehicles, preset.model.n_heads, 10, 10)
+    assert all(s.decision.q is None for s in rollout(env, RandomPolicy(0), 2))
+    # What a student writes: act() returning the (N,) array, read as Decision(actions).
+    plain = list(rollout(env, _Fixed(KEEP), 2))
+    assert plain and all(isinstance(s.decision, Decision) for s in plain)
+    assert all(s.decision.q is None and s.decision.attention is None for s in plain)
+    assert all(s.actions.dtype == np.int64 for s in plain)
+    assert Decision.of(None).actions is None and Decision.of(d) is d

@@ -216,3 +216,9 @@ class AgentQNetwork(nn.Module):
             "opposite": a_o.reshape(*lead, *a_o.shape[-3:]),
         }
         return q
+
+    def decide_with_attention(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor] | None]:
+        """:meth:`decide`, with the attention weights of this decision returned beside the values:
+        ``(Q (..., A), {"front": (..., H, T, T), "opposite": (..., H, T, T)} or None for VQMIX)``."""
+        q = self.decide(obs)
+        return q, self._last_attention

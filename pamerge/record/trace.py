@@ -204,13 +204,12 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
         rows["action"].append(
             np.full(len(names), -1) if step.actions is None else step.actions.copy()
         )
-        q = getattr(policy, "last_q", None)
+        q, att = step.decision.q, step.decision.attention
         if q is not None:
             rows["q"].append(np.asarray(q, dtype=np.float32))
-        att = getattr(getattr(policy, "agent", None), "last_attention", None)
         if att is not None:
             for enc in ENCODERS:
-                rows[f"{enc}_att"].append(att[enc].numpy())  # (N, H, T, T), a fresh tensor per call
+                rows[f"{enc}_att"].append(np.asarray(att[enc]))  # (N, H, T, T), fresh per decision
         rows["terms"].append(np.array([step.next.terms[t] for t in TERMS]))
         observe(step.next)
     if not rows["time"]:  # the episode was over at reset
