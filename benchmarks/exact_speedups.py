@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -34,7 +35,7 @@ def _cpu(fn) -> float:
     return time.process_time() - start
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--decisions", type=int, default=500, help="decisions timed per round (acting)")
@@ -119,6 +120,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{best['loop'] / best['foreach']:.2f}x, bit-identical: {same_updates}"
     )
 
+    return 0
+
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

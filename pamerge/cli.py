@@ -1,29 +1,26 @@
 """The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``bench``.
 
-``pamerge train --set SECTION.FIELD=VALUE`` (repeatable) changes one field of the preset
-(:meth:`Preset.with_overrides <pamerge.config.Preset.with_overrides>`), e.g.
-``--set model.history_features=relative``; the run's ``config.json`` and checkpoints hold the changed
-preset, so ``evaluate``, ``record`` and ``load_policy`` rebuild that network. A ``--resume`` is checked
-by :func:`pamerge.train.train` itself.
+It parses the arguments and calls the library; the work and its checks live there (e.g. ``--resume``
+is checked by :func:`pamerge.train.train`, ``--set SECTION.FIELD=VALUE`` applied by
+:meth:`Preset.with_overrides <pamerge.config.Preset.with_overrides>`). The run's ``config.json`` and
+checkpoints hold a changed preset, so ``evaluate``, ``record`` and ``load_policy`` rebuild that network.
 
-Names typed on the command line (presets, algorithms, policies, backends) are resolved here or in the
-one function each module offers for it. Every bad value, unreadable checkpoint or unwritable ``--out``
-ends with one line ``pamerge: error: ...`` and exit status 2, not a traceback (``--debug`` shows it);
-outputs are checked before any simulation runs.
+Every bad value, unreadable checkpoint or unwritable ``--out`` ends with one line
+``pamerge: error: ...`` and exit status 2, not a traceback (``--debug`` shows it); outputs are checked
+before any simulation runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import runpy
 import sys
-import time
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
 from pamerge.algorithms import ALGOS
+from pamerge.bench import BENCH_DIR, BENCHMARKS
 from pamerge.config import (
     BACKENDS,
     COLLISION_CRITERIA,
@@ -32,26 +29,20 @@ from pamerge.config import (
     Preset,
     get_preset,
 )
-from pamerge.shipped import candidates, shipped_dir
 
-__all__ = ["main", "build_parser", "error_line", "apply_overrides", "OVERRIDE_SECTIONS"]
+__all__ = [
+    "main",
+    "build_parser",
+    "error_line",
+    "apply_overrides",
+    "OVERRIDE_SECTIONS",
+    "BENCH_DIR",
+]
 
-BENCHMARKS = {
-    "env": "env_throughput.py",
-    "network": "network_throughput.py",
-    "backends": "backend_throughput.py",
-    "training": "training_throughput.py",
-    "exact": "exact_speedups.py",
-    "record": "record_overhead.py",
-}
-BENCH_DIR = shipped_dir(
-    "benchmarks"
-)  # beside pamerge/ in a checkout, <prefix>/share/pamerge/ when installed
-
-
+# Kept for one release under their former names here (BENCH_DIR: the Makefile's check-install prints
+# it): OVERRIDE_SECTIONS is pamerge.config.PRESET_SECTIONS, BENCH_DIR pamerge.bench's.
 OVERRIDE_SECTIONS = PRESET_SECTIONS
-"""The parts of a :class:`~pamerge.config.Preset` that ``--set SECTION.FIELD=VALUE`` can change (kept
-here for one release: :data:`pamerge.config.PRESET_SECTIONS`)."""
+"""The parts of a :class:`~pamerge.config.Preset` that ``--set SECTION.FIELD=VALUE`` can change."""
 
 
 def apply_overrides(preset: Preset, overrides: Sequence[str]) -> Preset:
@@ -89,15 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="act in this process and learn in a second one (both cores; the fixed schedule of "
         "pamerge.parallel: another run than the sequential one, as reproducible)",
     )
-    t.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="change one preset field, e.g. model.history_features=relative (repeatable; sections: "
-        + ", ".join(OVERRIDE_SECTIONS)
-        + ")",
+    sections = ", ".join(PRESET_SECTIONS)
+    _add_set(
+        t,
+        "change one preset field, e.g. model.history_features=relative (repeatable; sections: "
+        f"{sections})",
     )
 
     e = sub.add_parser(
@@ -180,14 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds", default="0-9", help="training seeds: 0-9 (range, ends included), 0,2,5 or 0-3,7"
     )
     w.add_argument("--preset", choices=sorted(PRESETS), default="small")
-    w.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="change one field of the preset for every run, as in train (repeatable)",
-    )
+    _add_set(w, "change one field of the preset for every run, as in train (repeatable)")
     w.add_argument("--backend", choices=BACKENDS, default="sumo")
     w.add_argument(
         "--out",
@@ -242,10 +222,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_set(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--set SECTION.FIELD=VALUE``, repeatable, collected in ``overrides``."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help=help,
+    )
+
+
 def _train(a: argparse.Namespace) -> None:
     from pamerge.train import train
 
-    preset = get_preset(a.preset).with_overrides(a.overrides)  # train() checks a --resume
+    preset = get_preset(a.preset).with_overrides(a.overrides)
     out = train(
         preset,
         a.algo,
@@ -304,43 +296,24 @@ def _evaluate(a: argparse.Namespace) -> None:
 
 def _record(a: argparse.Namespace) -> None:
     """``pamerge record``: one policy's episode, or IDM beside a checkpoint's policy (``--compare``)."""
-    from pamerge.checkpoint import load_checkpoint
-    from pamerge.config import Preset
-    from pamerge.env import MergeEnv
-    from pamerge.policies import load_policy, make_policy
+    from pamerge.policies import env_for, resolve_policy
     from pamerge.record import check_output, record_comparison, record_episode
     from pamerge.seeds import check_seed
 
     seed, out = check_seed(a.seed), check_output(a.out)
+    if a.compare and a.policy != "checkpoint":
+        raise ValueError(
+            "--compare records IDM beside a learned policy: use --policy checkpoint --checkpoint C"
+        )
     preset = get_preset(a.preset) if a.preset else None
-    if a.policy == "checkpoint":
-        if a.checkpoint is None:
-            raise ValueError(
-                "--policy checkpoint needs --checkpoint PATH (or choose --policy idm or random)"
-            )
-        learned = load_policy(a.checkpoint)
-        preset = preset or learned.preset
-        if a.compare:
-            for s in record_comparison(
-                learned, seed, out, scenario=preset.scenario, backend=a.backend, focus_agent=a.focus
-            ):
-                print(s.describe())
-            return
-        policy = learned
-    else:
-        if a.compare:
-            raise ValueError(
-                "--compare records IDM beside a learned policy: use --policy checkpoint --checkpoint C"
-            )
-        if (
-            preset is None and a.checkpoint is not None
-        ):  # the checkpoint's scenario, for comparable seeds
-            preset = Preset.from_dict(load_checkpoint(a.checkpoint)["preset"])
-        preset = preset or get_preset("small")
-        policy = make_policy(a.policy, seed=seed, n_actions=preset.scenario.n_actions)
-    env = MergeEnv(
-        preset.scenario, preset.reward, backend=a.backend, controller=policy.controller, seed=seed
-    )
+    policy, preset = resolve_policy(a.policy, a.checkpoint, preset, seed)
+    if a.compare:
+        for s in record_comparison(
+            policy, seed, out, scenario=preset.scenario, backend=a.backend, focus_agent=a.focus
+        ):
+            print(s.describe())
+        return
+    env = env_for(policy, preset.scenario, preset.reward, a.backend, seed=seed)
     try:
         print(record_episode(policy, env, seed, out, focus_agent=a.focus).describe())
     finally:
@@ -356,9 +329,8 @@ def _sweep(a: argparse.Namespace) -> None:
         raise ValueError(
             "--num-cpus sizes a local Ray; it cannot be combined with --address (the cluster has its own)"
         )
-    preset = get_preset(a.preset).with_overrides(a.overrides)
     result = sweep(
-        preset,
+        get_preset(a.preset).with_overrides(a.overrides),
         a.algo.split(","),
         parse_seeds(a.seeds),
         a.out,
@@ -376,84 +348,15 @@ def _sweep(a: argparse.Namespace) -> None:
 
 
 def _demo(a: argparse.Namespace) -> None:
-    from pamerge.checkpoint import check_writable_dir
-    from pamerge.evaluate import PolicySpec, evaluate, write_json
-    from pamerge.plots import evaluation_comparison, summary_table, training_curves
-    from pamerge.train import train
+    from pamerge.demo import demo
 
-    preset, out = get_preset(a.preset), check_writable_dir(a.out, "--out")
-    t0 = time.perf_counter()
-    runs = {}
-    for algo in ALGOS:
-        run = out / f"{algo}-seed{a.seed}"
-        resume = (run / "checkpoint.pt").exists()
-        print(
-            f"[demo] training {algo} ({a.preset} preset, seed {a.seed}){' - resuming' if resume else ''}"
-        )
-        train(preset, algo, a.seed, run, resume=resume, episodes=a.episodes)
-        runs[algo] = [run]
-    training_curves(runs, out / "training_curves")
-    specs = [
-        PolicySpec("pa-qmix", str(runs["pa-qmix"][0] / "policy.pt")),
-        PolicySpec("vqmix", str(runs["vqmix"][0] / "policy.pt")),
-        PolicySpec("idm"),
-        PolicySpec("random"),
-    ]
-    print(f"[demo] evaluating on {a.eval_episodes} held-out seeds")
-    result = evaluate(specs, preset, a.eval_episodes, workers=2)
-    write_json(result, out / "evaluation.json")
-    evaluation_comparison(result, out=out / "evaluation")
-    table = summary_table(result)
-    (out / "summary.md").write_text(
-        f"# pamerge demo ({a.preset} preset, training seed {a.seed}, "
-        f"{a.eval_episodes} held-out episodes)\n\n{table}\n"
-    )
-    print(table)
-    print(_demo_among_shipped(result, a.preset, a.seed))
-    print(f"[demo] done in {time.perf_counter() - t0:.0f} s; figures and summary.md in {out}")
+    demo(a.out, a.preset, episodes=a.episodes, eval_episodes=a.eval_episodes, seed=a.seed)
 
 
-def _demo_among_shipped(result: dict, preset: str, seed: int) -> str:
-    """Where the demo's training seed falls among the shipped seeds (their ``policy.pt``, on the same
-    held-out scenarios): a demo run is one more draw from the seed distribution, exact only on the CPU
-    type that made the shipped runs."""
-    from pamerge.pretrained import load_evaluation
-    from pamerge.stats import place_among, shipped_seed_values
+def _bench(a: argparse.Namespace) -> int:
+    from pamerge.bench import run_benchmark
 
-    try:
-        shipped = load_evaluation(preset)
-    except (ValueError, OSError):
-        return f"[demo] no shipped {preset!r} results to compare this seed with"
-    lines = [
-        f"[demo] this run (training seed {seed}) among the shipped {preset!r} training seeds, collisions per "
-        f"episode of policy.pt on the same held-out scenarios:"
-    ]
-    for algo in ALGOS:
-        rows = result["episodes"].get(algo, [])
-        if not rows:
-            continue
-        scenarios = [int(r["seed"]) for r in rows]
-        others = shipped_seed_values(shipped, f"{algo}-final", "collisions", scenarios)
-        mine = float(sum(float(r["collisions"]) for r in rows) / len(rows))
-        where = (
-            place_among(mine, list(others.values()))
-            if others
-            else f"{mine:.3g} (no shipped seeds on these scenarios)"
-        )
-        lines.append(f"  {algo:<8} {where}")
-    return "\n".join(lines)
-
-
-def _bench(a: argparse.Namespace) -> None:
-    path = BENCH_DIR / BENCHMARKS[a.which]
-    if not path.exists():
-        raise FileNotFoundError(
-            f"benchmark {path} not found; looked in "
-            f"{', '.join(str(p) for p in candidates('benchmarks'))} (set PAMERGE_DATA to a "
-            f"folder holding benchmarks/)"
-        )
-    sys.argv = [str(path), *a.args]
-    runpy.run_path(str(path), run_name="__main__")
+    return run_benchmark(a.which, a.args)
 
 
 def error_line(err: BaseException) -> str:
@@ -461,8 +364,7 @@ def error_line(err: BaseException) -> str:
     if isinstance(err, OSError) and err.strerror:
         where = " -> ".join(str(f) for f in (err.filename, err.filename2) if f is not None)
         return f"{where}: {err.strerror}" if where else err.strerror
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -480,7 +382,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "bench": _bench,
     }
     try:
-        handlers[a.command](a)
+        return int(handlers[a.command](a) or 0)
     except TrainingDiverged as err:
         if a.debug:
             raise
@@ -499,7 +401,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print(f"pamerge: interrupted; {again}", file=sys.stderr)
         return 130
-    return 0
 
 
 if __name__ == "__main__":

@@ -30,7 +30,14 @@ import torch
 
 from pamerge.algorithms import ALGOS, get_algorithm
 from pamerge.checkpoint import load_checkpoint
-from pamerge.config import ACCELERATIONS, Preset, RewardWeights, ScenarioConfig, obs_dim_for
+from pamerge.config import (
+    ACCELERATIONS,
+    Preset,
+    RewardWeights,
+    ScenarioConfig,
+    get_preset,
+    obs_dim_for,
+)
 from pamerge.decision import Decision, Policy
 from pamerge.env import MergeEnv
 from pamerge.nn import AgentQNetwork
@@ -46,6 +53,7 @@ __all__ = [
     "RandomPolicy",
     "load_policy",
     "make_policy",
+    "resolve_policy",
     "env_for",
     "make_env",
     "idm_acceleration",
@@ -238,6 +246,32 @@ def make_policy(
     if policy.name != name:
         raise ValueError(f"checkpoint {checkpoint} holds a {policy.name} policy, not {name}")
     return policy
+
+
+def resolve_policy(
+    name: str,
+    checkpoint: Path | str | None = None,
+    preset: Preset | None = None,
+    seed: int = 0,
+) -> tuple[Policy, Preset]:
+    """The policy a command line names and the preset its episodes run on (``pamerge record``).
+
+    ``name="checkpoint"`` is the learned policy in ``checkpoint``, others are :func:`make_policy`'s. The
+    preset is ``preset`` if given, else the checkpoint's (so that a baseline named beside a checkpoint
+    drives comparable scenarios), else ``small``.
+    """
+    if name == "checkpoint":
+        if checkpoint is None:
+            raise ValueError(
+                "--policy checkpoint needs --checkpoint PATH (or choose --policy idm or random)"
+            )
+        learned = load_policy(checkpoint)
+        return learned, preset or learned.preset
+    if preset is None and checkpoint is not None:
+        preset = Preset.from_dict(load_checkpoint(checkpoint)["preset"])
+    preset = preset or get_preset("small")
+    sc = preset.scenario
+    return make_policy(name, checkpoint, seed=seed, n_actions=sc.n_actions, scenario=sc), preset
 
 
 def env_for(

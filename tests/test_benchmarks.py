@@ -1,5 +1,7 @@
 """The training benchmark runs the real pieces and says which episodes it timed (no timing is asserted)."""
 
+import sys
+
 import pytest
 
 from pamerge.cli import main
@@ -8,6 +10,7 @@ from pamerge.pretrained import run_dirs
 
 def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
     policy = run_dirs("pa-qmix")[3] / "best.pt"
+    argv = list(sys.argv)
     assert (
         main(
             [
@@ -25,6 +28,7 @@ def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
         )
         == 0
     )
+    assert sys.argv == argv  # the script's main(argv) is called: nothing is rewritten
     out = capsys.readouterr().out
     assert f"trained utility network from {policy}, epsilon 0.05" in out
     for part in (

@@ -123,7 +123,7 @@ def test_evaluate_groups_checkpoints_by_label(tmp_path):
 
 
 def test_demo_places_its_seed_among_the_shipped_seeds():
-    from pamerge.cli import _demo_among_shipped
+    from pamerge.demo import among_shipped
     from pamerge.pretrained import load_evaluation
     from pamerge.seeds import eval_seeds
 
@@ -132,7 +132,33 @@ def test_demo_places_its_seed_among_the_shipped_seeds():
     # a demo run that collided in 2 of the 10 scenarios: 0.2 per episode, set among the shipped
     # seeds' policy.pt on the same 10 scenarios
     rows = [{"seed": s, "collisions": int(k < 2)} for k, s in enumerate(seeds)]
-    text = _demo_among_shipped({"episodes": {"pa-qmix": rows}}, "small", 0)
+    text = among_shipped({"episodes": {"pa-qmix": rows}}, "small", 0)
     n = len({r["source"] for r in shipped["episodes"]["pa-qmix-final"]})
     assert "pa-qmix" in text and f"lowest of {n + 1}" in text and "0.2:" in text
-    assert "no shipped 'nowhere' results" in _demo_among_shipped({"episodes": {}}, "nowhere", 0)
+    assert "no shipped 'nowhere' results" in among_shipped({"episodes": {}}, "nowhere", 0)
+
+
+def test_set_overrides_reach_every_section_of_a_preset():
+    # Preset.with_overrides finds the sections from the dataclass, so a section added later (here a
+    # made-up one on a subclass) is settable without touching the command line.
+    from dataclasses import dataclass, field
+
+    from pamerge.cli import apply_overrides
+    from pamerge.config import PRESET_SECTIONS, Preset, get_preset
+
+    @dataclass(frozen=True)
+    class Limits:
+        headway: float = 1.0
+
+    @dataclass(frozen=True)
+    class WithLimits(Preset):
+        limits: Limits = field(default_factory=Limits)
+
+    p = WithLimits(name="x").with_overrides(["limits.headway=2.5", "train.lr=0.1"])
+    assert isinstance(p, WithLimits) and p.limits.headway == 2.5 and p.train.lr == 0.1
+    assert p.name == "x+limits.headway=2.5+train.lr=0.1"
+    with pytest.raises(ValueError, match=r"unknown section 'limit'; choose one of \[.*'limits'\]"):
+        WithLimits(name="x").with_overrides(["limit.headway=2"])
+    assert {"scenario", "reward", "model", "train"} <= set(PRESET_SECTIONS)
+    tiny = get_preset("tiny")
+    assert apply_overrides(tiny, ["model.d_model=8"]) == tiny.with_overrides(["model.d_model=8"])
