@@ -9,7 +9,7 @@ merge-road vehicle it is the lane-0 highway vehicle, not yet past the merge poin
 merge point is closest to i's; for a lane-0 highway vehicle, the same on the merge road. Lane-1 vehicles
 and vehicles past the merge have none.
 
-Information state (paper, eq. agent_state): ``S_i(t) = [S̄_i(t), vec(F_i(t)), vec(O_i(t))]`` with
+Information state (paper eq. (10); F and O are eqs. (11)-(12)): ``S_i(t) = [S̄_i(t), vec(F_i(t)), vec(O_i(t))]`` with
 ``S̄ = (x, y, v, a)`` and F, O the neighbours' last w+1 kinematic states, oldest row first, row-major;
 length ``4 + 8 (w + 1)``. Rows with no vehicle (none, or before it existed) are zeros.
 

@@ -1,4 +1,4 @@
-"""The learning maths of QMIX (paper eqs. qmix_target and qmix_loss), as small pure functions, plus
+"""The learning maths of QMIX (paper eqs. (6) and (7)), as small pure functions, plus
 :class:`QMixLearner`, which owns the networks, their target copies and the optimiser.
 
 * target ``y(m) = r(m) + γ (1 - done(m)) max_{a'} Q_tot(o'(m), a'; θ⁻)`` -- by the IGM property the

@@ -4,15 +4,15 @@ Axis vocabulary of the shape comments: ``B`` batch (any leading axes flattened i
 steps of the window (``w + 1``), ``F`` kinematic features (4: x, y, v, a), ``H`` heads, ``D`` model
 width (``d_model``), ``d`` width of one head (``D / H``).
 
-Paper, section "Attention Neural Networks": for head ``j``
+Paper, section "Attention Neural Networks" (eqs. (3)-(4)): for head ``j``
 
     Q_j = S W_Q^j,  K_j = S W_K^j,  V_j = S W_V^j,
     A_j = softmax(Q_j K_j^T / sqrt(d_j)),  Z_j = A_j V_j,
     Z = [Z_1 ... Z_H] W_O.
 
-Section "Partial Attention" (eqs. 22-31): ``LN`` over the 4 features of every row, a linear
-embedding ``4 -> D``, ``MHA``, a fixed temporal weighting ``E = Z^T alpha`` with
-``alpha = softmax(linspace(0.5, 1, w + 1))``, then ``E' = LN(E + FFN(E))``.
+Section "Partial Attention" (eqs. (13)-(22), as the compiled paper numbers them): ``LN`` over the 4
+features of every row, a linear embedding ``4 -> D``, ``MHA``, a fixed temporal weighting
+``E = Z^T alpha`` with ``alpha = softmax(linspace(0.5, 1, w + 1))``, then ``E' = LN(E + FFN(E))``.
 
 Two options of the encoder are not in the paper; they test why its learned attention stays close to
 uniform (:mod:`pamerge.probe`, notebook 09). The defaults are the paper's encoder, parameter for parameter:
@@ -216,7 +216,7 @@ class PartialAttentionEncoder(nn.Module):
     ``LN`` (eps 1e-5) over the 4 features of each row -> linear ``4 -> D`` -> ``MHA`` -> fixed
     temporal weights ``E = Z^T alpha`` -> ``E' = LN(E + FFN(E))`` with ``FFN = Linear-ReLU-Linear``.
 
-    With ``attention=False`` (the VQMIX ablation: the paper's eqs. 26 and 27 omitted) the ``MHA``
+    With ``attention=False`` (the VQMIX ablation: the paper's eqs. (17) and (18) omitted) the ``MHA``
     step is skipped (``Z = X``) and the module holds no attention parameters.
 
     The multi-head attention has no positional encoding, so it is permutation-equivariant in time;
