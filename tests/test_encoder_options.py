@@ -496,3 +496,8 @@ def test_window_normalise_exercise_checker() -> None:
     ):
         fb = check_window_normalise(fn)
         assert not fb.passed and words in str(fb) and "Hint: " in str(fb), (words, str(fb))
+    from pamerge.exercises._feedback import CALLED_LIBRARY
+    from pamerge.nn import window_normalise as library
+
+    fb = check_window_normalise(lambda h, f: library(h, f)[0])
+    assert not fb.passed and CALLED_LIBRARY in str(fb) and "window_normalise" in str(fb)

@@ -11,7 +11,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from pamerge.evaluate import confidence_interval, paired_difference
+from pamerge import evaluate
+from pamerge.analysis import received_weight
 from pamerge.exercises import NOT_DONE, Feedback, solutions
 from pamerge.exercises._feedback import CALLED_LIBRARY, reset_tries
 from pamerge.exercises.attention import check_encoder, check_multihead_attention, check_s_prime
@@ -23,6 +24,7 @@ from pamerge.exercises.reward import check_reward_by_hand
 from pamerge.exercises.training import check_qmix_loss
 from pamerge.nn import MultiHeadAttention, PartialAttentionEncoder
 from pamerge.observation import information_states, neighbours
+from pamerge.stats import confidence_interval, paired_difference
 
 
 def stub(*args):
@@ -725,7 +727,9 @@ def test_qmix_loss_checker_refuses_the_library():
 # --- lesson 06 ---------------------------------------------------------------------------------------
 def test_paired_difference_checker():
     assert check_paired_difference(solutions.paired_difference).passed
-    assert check_paired_difference(paired_difference).passed
+    assert check_paired_difference(
+        lambda a, b: confidence_interval(a - b)
+    ).passed  # allowed: the t step
     assert_fails(check_paired_difference(stub), NOT_DONE)
 
     def unpaired(a, b):
@@ -733,21 +737,41 @@ def test_paired_difference_checker():
             confidence_interval(a)[1], confidence_interval(b)[1]
         )
 
-    assert_fails(check_paired_difference(unpaired), "unpaired")
-    assert_fails(
-        check_paired_difference(lambda a, b: solutions.paired_difference(b, a)), "the sign"
-    )
-
     def normal(a, b):
         return np.mean(a - b), 1.96 * np.std(a - b, ddof=1) / math.sqrt(len(a))
-
-    assert_fails(check_paired_difference(normal), "Student's t")
 
     def ddof0(a, b):
         return np.mean(a - b), 2.201 * np.std(a - b) / math.sqrt(len(a))
 
-    assert_fails(check_paired_difference(ddof0), "ddof=0")
+    def std_error(a, b):
+        return np.mean(a - b), np.std(a - b, ddof=1) / math.sqrt(len(a))
+
+    def std_only(a, b):
+        return np.mean(a - b), np.std(a - b, ddof=1)
+
+    named = {
+        "unpaired": unpaired,
+        "the sign": lambda a, b: solutions.paired_difference(b, a),
+        "Student's t": normal,
+        "ddof=0": ddof0,
+        "the standard error": std_error,
+        "the standard deviation of the differences": std_only,
+    }
+    messages = set()
+    for words, fn in named.items():
+        fb = check_paired_difference(fn)
+        assert_fails(fb, words)
+        messages.add(fb.message)
+    assert len(messages) == len(named)  # each mistake its own message
     assert_fails(check_paired_difference(lambda a, b: 3.0), "pair")
+
+
+def test_paired_difference_checker_refuses_the_library():
+    assert_fails(check_paired_difference(paired_difference), CALLED_LIBRARY, "paired_difference")
+    assert_fails(
+        check_paired_difference(lambda a, b: evaluate.paired_difference(list(a), list(b))),
+        CALLED_LIBRARY,  # the re-export under pamerge.evaluate is the same function
+    )
 
 
 def test_paired_difference_pairs_by_scenario():
@@ -772,7 +796,53 @@ def test_paired_difference_pairs_by_scenario():
 def test_received_weights_checker():
     assert check_received_weights(solutions.received_weights).passed
     assert_fails(check_received_weights(stub), NOT_DONE)
-    assert_fails(check_received_weights(lambda a: a.mean(axis=(1, 3))), "averaged over the keys")
-    assert_fails(check_received_weights(lambda a: a.sum(axis=(1, 2))), "a sum, not a mean")
-    assert_fails(check_received_weights(lambda a: a[:, 0].mean(axis=1)), "first head")
-    assert_fails(check_received_weights(lambda a: a.mean(axis=2)), "heads (axis 1)")
+    named = {
+        "averaged over the keys": lambda a: a.mean(axis=(1, 3)),
+        "a sum, not a mean": lambda a: a.sum(axis=(1, 2)),
+        "first head": lambda a: a[:, 0].mean(axis=1),
+        "newest query": lambda a: a[:, :, -1].mean(axis=1),
+        "heads (axis 1)": lambda a: a.mean(axis=2),
+        "only one axis was averaged": lambda a: a.mean(axis=1),
+        "the keys were averaged away": lambda a: a.mean(axis=(2, 3)),
+    }
+    messages = set()
+    for words, fn in named.items():
+        fb = check_received_weights(fn)
+        assert_fails(fb, words)
+        messages.add(fb.message)
+    assert len(messages) == len(named)
+
+
+def test_received_weights_checker_refuses_the_library():
+    assert_fails(
+        check_received_weights(lambda a: received_weight(a).mean(axis=1)),
+        CALLED_LIBRARY,
+        "received_weight",
+    )
+
+
+# --- two-step hints in every lesson ------------------------------------------------------------------
+def _wrong_answers():
+    # (checker, an answer that is wrong but not a stub), one per checker of lessons 06-09
+    from pamerge.exercises.attention_analysis import check_window_normalise
+    from pamerge.exercises.highway import check_decision_step
+
+    return [
+        (check_paired_difference, lambda a, b: (np.mean(a - b), 0.0)),
+        (check_received_weights, lambda att: att.sum(axis=(1, 2))),
+        (check_decision_step, lambda x, v, a, dt, n: (x + v * dt, v + a * dt)),
+        (check_window_normalise, lambda h, f: h),
+    ]
+
+
+@pytest.mark.parametrize("check, wrong", _wrong_answers(), ids=lambda c: getattr(c, "__name__", ""))
+def test_lessons_06_to_09_give_the_idea_then_the_steps(check, wrong):
+    assert check.idea and check.steps and check.steps not in check.idea
+    first = check(stub)
+    assert first.not_done and first.hint == check.idea and check.steps not in str(first)
+    assert "hint=True" in str(first)
+    one = check(wrong)
+    assert not one.passed and one.hint == check.idea and not one.steps, str(one)
+    two = check(wrong)
+    assert two.steps == check.steps and f"Steps: {check.steps}" in str(two)
+    assert check(wrong, hint=True).steps == check.steps

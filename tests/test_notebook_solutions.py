@@ -46,7 +46,17 @@ NOTEBOOKS = [p for p in sorted(NOTEBOOK_DIR.glob("*.ipynb")) if any(map(_is_exer
 def _checker(name: str):
     import pamerge.exercises as pkg
 
-    for module in ("dec_pomdp", "attention", "qmix", "reward", "training"):
+    for module in (
+        "dec_pomdp",
+        "attention",
+        "qmix",
+        "reward",
+        "training",
+        "evaluation",
+        "recording",
+        "highway",
+        "attention_analysis",
+    ):
         mod = __import__(f"{pkg.__name__}.{module}", fromlist=[name])
         if hasattr(mod, name):
             return getattr(mod, name)

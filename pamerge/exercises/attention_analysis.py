@@ -4,7 +4,8 @@ The paper's encoder applies LayerNorm to each *row* ``(x, y, v, a)`` of a neighb
 ``history_norm="window"`` option standardises each *feature* across the ``T`` steps instead. The student
 writes ``my_window_normalise(hist (B, T, F), floor) -> (B, T, F)``: ``(hist - mean_T) / sqrt(var_T + floor^2)``
 with the population variance over the time axis. :func:`check_window_normalise` compares it with
-:func:`pamerge.nn.attention.window_normalise` and names the usual mistakes.
+:func:`pamerge.nn.attention.window_normalise` and names the usual mistakes; an answer that calls
+``window_normalise`` itself does not pass.
 """
 
 from __future__ import annotations
@@ -15,15 +16,20 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pamerge.exercises._feedback import Feedback, as_array, call, failed, first_match, passed
+from pamerge.exercises._feedback import (
+    Feedback,
+    as_array,
+    call,
+    checker,
+    failed,
+    first_match,
+    passed,
+)
 from pamerge.nn.attention import WINDOW_STD_FLOOR, window_normalise
 
 __all__ = ["check_window_normalise"]
 
-HINT = (
-    "hist has axes (B, T, F): take the mean and the population variance over the time axis (dim=1, "
-    "keepdim=True, unbiased=False), then (hist - mean) / sqrt(var + floor**2)"
-)
+_FORBID = {window_normalise: "pamerge.nn.window_normalise"}
 
 
 def _histories() -> Tensor:
@@ -62,10 +68,22 @@ def _mistakes(hist: Tensor, floor: float) -> dict[str, np.ndarray]:
     return {k: v.numpy() for k, v in out.items()}
 
 
+@checker(
+    idea=(
+        "the paper's LayerNorm standardises each row (one time step) across its 4 features; here each "
+        "feature is standardised across the T steps of the window instead, as a statistician "
+        "standardises a column -- and a feature that does not change over the window (y in one lane) "
+        "must not divide by zero"
+    ),
+    steps=(
+        "mean = hist.mean(dim=1, keepdim=True); var = hist.var(dim=1, unbiased=False, keepdim=True) "
+        "(the population variance, both (B, 1, F)); return (hist - mean) / torch.sqrt(var + floor**2)"
+    ),
+)
 def check_window_normalise(fn: Callable[[Tensor, float], Tensor]) -> Feedback:
     """Check ``fn(hist (B, T, F), floor) -> (B, T, F)`` on seeded histories with a constant feature."""
     hist, floor = _histories(), WINDOW_STD_FLOOR
-    out, fb = call(fn, hist.clone(), floor, hint=HINT)
+    out, fb = call(fn, hist.clone(), floor, forbid=_FORBID)
     if fb is not None:
         return fb
     got = as_array(out)
@@ -73,14 +91,12 @@ def check_window_normalise(fn: Callable[[Tensor, float], Tensor]) -> Feedback:
     if got.shape != want.shape:
         return failed(
             f"shape {got.shape}, expected (B, T, F) = {want.shape}: keep the time axis "
-            f"(keepdim=True on the mean and the variance)",
-            HINT,
+            f"(keepdim=True on the mean and the variance)"
         )
     if not np.isfinite(got).all():
         return failed(
             "the result holds NaN or inf: y is constant over the window, so its variance is 0; the "
-            "floor keeps the division finite (sqrt(var + floor**2))",
-            HINT,
+            "floor keeps the division finite (sqrt(var + floor**2))"
         )
     if np.allclose(got, want, atol=1e-5):
         return passed(
@@ -89,4 +105,4 @@ def check_window_normalise(fn: Callable[[Tensor, float], Tensor]) -> Feedback:
         )
     with torch.no_grad():
         mistake = first_match(got, _mistakes(hist, floor), atol=1e-5)
-    return failed("the normalised rows differ" + (f": {mistake}" if mistake else ""), HINT)
+    return failed("the normalised rows differ" + (f": {mistake}" if mistake else ""))

@@ -5,8 +5,10 @@ straight along +x at speed ``v`` (m/s) holds the acceleration ``a`` (m/s^2) for 
 seconds, which highway-env integrates in ``substeps`` sub-steps of ``Vehicle.step`` (explicit Euler: each
 sub-step moves at the speed it starts with, then changes the speed). :func:`check_decision_step`
 compares the answer with a real highway-env ``Vehicle`` stepped the same way, and recognises SUMO's
-ballistic update, the semi-implicit order and a forgotten sub-step count.
-:func:`solution_decision_step` is the reference answer (read it last; the checker does not use it).
+ballistic update, the semi-implicit order and a forgotten sub-step count; an answer that steps a
+highway-env vehicle itself does not pass. The reference answer is
+:func:`pamerge.exercises.solutions.decision_step` (:func:`solution_decision_step` here is its former
+name, kept for one release); the checker does not use it.
 """
 
 from __future__ import annotations
@@ -15,14 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pamerge.exercises._feedback import Feedback, call, failed, first_match, passed
+from pamerge.exercises._feedback import Feedback, call, checker, failed, first_match, passed
 
 __all__ = ["check_decision_step", "solution_decision_step", "highway_env_decision_step"]
-
-HINT = (
-    "repeat substeps times with h = dt / substeps: first x += v * h (the speed at the start of the "
-    "sub-step), then v += a * h"
-)
 
 # (x m, v m/s, a m/s^2, dt s, substeps): accelerating, braking, standing start, and a finer sub-step count.
 CASES = (
@@ -53,12 +50,21 @@ def highway_env_decision_step(
 def solution_decision_step(
     x: float, v: float, a: float, dt: float, substeps: int
 ) -> tuple[float, float]:
-    """Reference answer: ``substeps`` explicit-Euler sub-steps."""
-    h = dt / substeps
-    for _ in range(substeps):
-        x += v * h
-        v += a * h
-    return x, v
+    """The reference answer under its former name, kept for one release:
+    :func:`pamerge.exercises.solutions.decision_step`."""
+    from pamerge.exercises.solutions import decision_step  # solutions imports the lesson modules
+
+    return decision_step(x, v, a, dt, substeps)
+
+
+def _forbid() -> dict[Callable[..., object], str]:
+    # highway-env is imported only when a check runs (as highway_env_decision_step does)
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return {
+        highway_env_decision_step: "pamerge.exercises.highway.highway_env_decision_step",
+        Vehicle.step: "highway-env's Vehicle.step",
+    }
 
 
 def _mistakes(
@@ -81,18 +87,30 @@ def _mistakes(
     }
 
 
+@checker(
+    idea=(
+        "highway-env does not integrate a decision in one go: Vehicle.step is called several times per "
+        "decision, each time over an equal share of dt, and each call is the plainest (explicit) Euler "
+        "step -- think about which speed the position update of a sub-step uses"
+    ),
+    steps=(
+        "h = dt / substeps; repeat substeps times: x += v * h (the speed at the start of the "
+        "sub-step), then v += a * h; return (x, v)"
+    ),
+)
 def check_decision_step(
     fn: Callable[[float, float, float, float, int], tuple[float, float]],
 ) -> Feedback:
     """Check ``fn(x, v, a, dt, substeps) -> (x_new, v_new)`` against a real highway-env vehicle."""
+    forbid = _forbid()
     for case in CASES:
-        out, fb = call(fn, *case, hint=HINT)
+        out, fb = call(fn, *case, forbid=forbid)
         if fb is not None:
             return fb
         try:
             got = np.array([float(out[0]), float(out[1])])
         except (TypeError, ValueError, IndexError):
-            return failed(f"return a pair (x_new, v_new); got {out!r}", HINT)
+            return failed(f"return a pair (x_new, v_new); got {out!r}")
         want = np.array(highway_env_decision_step(*case))
         if np.allclose(got, want, rtol=0.0, atol=1e-9):
             continue
@@ -101,8 +119,7 @@ def check_decision_step(
         return failed(
             f"for x = {x} m, v = {v} m/s, a = {a} m/s^2, dt = {dt} s, {n} sub-steps you return "
             f"({got[0]:.4f} m, {got[1]:.4f} m/s); highway-env gives ({want[0]:.4f} m, {want[1]:.4f} m/s)"
-            + (f": {mistake}" if mistake else ""),
-            HINT,
+            + (f": {mistake}" if mistake else "")
         )
     return passed(
         f"your step matches highway-env's Vehicle.step on all {len(CASES)} cases, to 1e-9 m."

@@ -18,7 +18,6 @@ import torch
 from torch import Tensor
 
 from pamerge.config import RewardWeights, ScenarioConfig
-from pamerge.evaluate import confidence_interval
 from pamerge.exercises.training import TrainingRun
 from pamerge.nn import QMixer
 from pamerge.observation import neighbours
@@ -27,6 +26,7 @@ from pamerge.replay import Batch
 from pamerge.runner import rollout
 from pamerge.seeds import episode_seed
 from pamerge.sim import Snapshot
+from pamerge.stats import confidence_interval
 
 __all__ = [
     "information_states",
@@ -40,6 +40,7 @@ __all__ = [
     "train_episode",
     "paired_difference",
     "received_weights",
+    "decision_step",
     "window_normalise",
 ]
 
@@ -189,6 +190,16 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, fl
 def received_weights(att: np.ndarray) -> np.ndarray:
     """``(M, H, T, T) -> (M, T)``: the weight each key receives, averaged over heads and queries."""
     return np.asarray(att).mean(axis=(1, 2))
+
+
+# --- lesson 08 ---------------------------------------------------------------------------------------
+def decision_step(x: float, v: float, a: float, dt: float, substeps: int) -> tuple[float, float]:
+    """One decision of highway-env's kinematics: ``substeps`` explicit-Euler sub-steps of ``dt / substeps`` s."""
+    h = dt / substeps  # s
+    for _ in range(substeps):
+        x += v * h  # moves at the speed the sub-step starts with (m)
+        v += a * h  # then changes the speed (m/s)
+    return x, v
 
 
 # --- lesson 09 ---------------------------------------------------------------------------------------
