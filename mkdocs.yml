@@ -26,6 +26,8 @@ plugins:
       include_source: true     # a download button per notebook
       cache: false             # no .cache/ folder in the repository
       ignore_h1_titles: true   # the navigation's titles come from docs/site_hooks.py
+      # MathJax copied beside the pages by docs/site_hooks.py (from jupyter-server-mathjax): no CDN
+      custom_mathjax_url: "../assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full,Safe,local/pamerge"
 markdown_extensions:
   - tables
   - admonition

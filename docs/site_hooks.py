@@ -8,8 +8,11 @@ from what exists: a notebook or a docs page added later appears without editing 
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import logging
 import re
+import shutil
 from pathlib import Path
 
 from mkdocs.plugins import event_priority
@@ -37,6 +40,30 @@ DOCS_ORDER = (
     "torchrl.md",
 )
 MEDIA = ("*.png", "*.gif", "*.svg", "*.jpg")
+# MathJax 2.7 for the notebooks' TeX, copied from the jupyter-server-mathjax package (the dev extra) so
+# the pages typeset their equations with no CDN and no network; mkdocs.yml's custom_mathjax_url points
+# the notebook pages (all in notebooks/) at MATHJAX_DIR. Only what TeX input and HTML-CSS output with
+# the STIX-Web fonts need is copied (about 2.5 MB of the package's 12).
+MATHJAX_DIR = "assets/mathjax"
+MATHJAX_PARTS = (
+    "LICENSE",
+    "MathJax.js",
+    "config",
+    "extensions",
+    "jax/input",
+    "jax/element",
+    "jax/output/HTML-CSS",
+    "fonts/HTML-CSS/STIX-Web",
+)
+MATHJAX_SKIP = ("a11y",)  # the accessibility explorer: 3.7 MB, loaded only on request
+# Loaded after the page's own MathJax configuration (custom_mathjax_url's config=...,local/pamerge):
+# the package ships the STIX-Web web fonts only, so HTML-CSS is told to use them and nothing else.
+MATHJAX_LOCAL_CONFIG = """MathJax.Hub.Config({
+  "HTML-CSS": {availableFonts: [], preferredFont: null, webFont: "STIX-Web", imageFont: null}
+});
+MathJax.Ajax.loadComplete("[MathJax]/config/local/pamerge.js");
+"""
+log = logging.getLogger("mkdocs.hooks.site")
 STYLES = ("docs/extra.css",)  # mkdocs.yml's extra_css
 
 
@@ -114,3 +141,36 @@ def on_files(files: Files, config) -> Files:
         for p in paths
     ]
     return Files(kept + site)
+
+
+def mathjax_source() -> Path | None:
+    """The MathJax files of the installed jupyter-server-mathjax package, or None."""
+    spec = importlib.util.find_spec("jupyter_server_mathjax")
+    if spec is None or spec.origin is None:
+        return None
+    static = Path(spec.origin).parent / "static"
+    return static if (static / "MathJax.js").is_file() else None
+
+
+def on_post_build(config) -> None:
+    """Copy MathJax beside the pages, so the notebooks' equations render offline."""
+    src = mathjax_source()
+    if src is None:
+        log.info(
+            "jupyter-server-mathjax is not installed: the notebook pages show their TeX as text"
+        )
+        return
+    dest = Path(config.site_dir) / MATHJAX_DIR
+    for part in MATHJAX_PARTS:
+        if (src / part).is_dir():
+            shutil.copytree(
+                src / part,
+                dest / part,
+                dirs_exist_ok=True,
+                ignore=shutil.ignore_patterns(*MATHJAX_SKIP),
+            )
+        else:
+            (dest / part).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / part, dest / part)
+    (dest / "config" / "local").mkdir(parents=True, exist_ok=True)
+    (dest / "config" / "local" / "pamerge.js").write_text(MATHJAX_LOCAL_CONFIG, encoding="utf-8")

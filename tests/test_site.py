@@ -8,6 +8,7 @@ committed outputs, never executed. Skipped, with the reason, where the site pack
 from __future__ import annotations
 
 import html as html_lib
+import importlib.util
 import json
 import os
 import re
@@ -94,3 +95,19 @@ def test_pages_fetch_no_fonts(site: Path) -> None:
     """theme.font is off: the pages use the system fonts and load nothing from a font service."""
     for page in site.rglob("*.html"):
         assert "fonts.googleapis" not in page.read_text(encoding="utf-8"), page
+
+
+def test_notebook_pages_typeset_their_tex_without_a_cdn(site: Path) -> None:
+    """The notebooks' equations are typeset by a MathJax copied beside the pages, not fetched."""
+    for nb in _notebooks():
+        html = (site / "notebooks" / f"{nb.stem}.html").read_text(encoding="utf-8")
+        assert '<script src="../assets/mathjax/MathJax.js?config=' in html, nb.name
+        assert not re.search(r"https?://[^\"'\s]*mathjax", html, re.I), nb.name
+    if importlib.util.find_spec("jupyter_server_mathjax") is None:
+        pytest.skip("jupyter-server-mathjax not installed: the pages show their TeX as text")
+    mathjax = site / "assets" / "mathjax"
+    assert (mathjax / "MathJax.js").is_file()
+    assert (mathjax / "config" / "TeX-AMS-MML_HTMLorMML-full.js").is_file()
+    assert (mathjax / "config" / "local" / "pamerge.js").is_file()
+    assert (mathjax / "jax" / "output" / "HTML-CSS" / "fonts" / "STIX-Web").is_dir()
+    assert any((mathjax / "fonts" / "HTML-CSS" / "STIX-Web" / "woff").rglob("*.woff"))
