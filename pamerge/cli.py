@@ -367,9 +367,22 @@ def error_line(err: BaseException) -> str:
     return " ".join(str(err).split()) or type(err).__name__
 
 
+def _stopped(a: argparse.Namespace) -> str:
+    """What an interrupted command left, and how to go on."""
+    return {
+        "train": "a training run can continue with --resume",
+        "sweep": "run the same sweep again: finished runs are skipped, the others resumed",
+        "demo": "run the same demo again: its training runs resume from their checkpoints",
+        "evaluate": f"nothing written to {getattr(a, 'out', None)} (written only once every episode has run)",
+        "record": f"nothing written to {getattr(a, 'out', None)}",
+    }.get(a.command, "stopped")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``pamerge`` console script; returns the exit status."""
+    """Entry point of the ``pamerge`` console script; returns the exit status (130 after Ctrl-C, 143
+    after SIGTERM: :mod:`pamerge.interrupt`)."""
     from pamerge.checkpoint import CheckpointError
+    from pamerge.interrupt import SIGINT_STATUS, SIGTERM_STATUS, sigterm_seen, terminate_raises
     from pamerge.qmix import TrainingDiverged
 
     a = build_parser().parse_args(argv)
@@ -382,25 +395,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         "bench": _bench,
     }
     try:
-        return int(handlers[a.command](a) or 0)
-    except TrainingDiverged as err:
-        if a.debug:
+        with terminate_raises():
+            status = int(handlers[a.command](a) or 0)
+    except BaseException as err:
+        # SIGTERM whatever exception a library made of the signal (Ray: SystemExit(1))
+        term = sigterm_seen()
+        if term or isinstance(err, KeyboardInterrupt):
+            what = "terminated (SIGTERM)" if term else "interrupted"
+            print(f"pamerge: {what}; {_stopped(a)}", file=sys.stderr)
+            return SIGTERM_STATUS if term else SIGINT_STATUS
+        if a.debug or not isinstance(err, Exception):
             raise
-        print(f"pamerge: training stopped: {err}", file=sys.stderr)
-        return 1
-    except (ValueError, CheckpointError, OSError, zipfile.BadZipFile, RuntimeError) as err:
-        if a.debug:
-            raise
-        print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        again = (
-            "run the same sweep again: finished runs are skipped, the others resumed"
-            if a.command == "sweep"
-            else "a training run can continue with --resume"
-        )
-        print(f"pamerge: interrupted; {again}", file=sys.stderr)
-        return 130
+        if isinstance(err, TrainingDiverged):
+            print(f"pamerge: training stopped: {err}", file=sys.stderr)
+            return 1
+        if isinstance(
+            err, (ValueError, CheckpointError, OSError, zipfile.BadZipFile, RuntimeError)
+        ):
+            print(f"pamerge: error: {error_line(err)}", file=sys.stderr)
+            return 2
+        raise
+    return status
 
 
 if __name__ == "__main__":

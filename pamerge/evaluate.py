@@ -58,6 +58,7 @@ from tqdm.auto import tqdm
 from pamerge.checkpoint import atomic_write
 from pamerge.config import ACCELERATIONS, COLLISION_CRITERIA, Preset, ScenarioConfig
 from pamerge.env import MergeEnv
+from pamerge.interrupt import signals_held, terminate_raises, worker_init
 from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
 from pamerge.seeds import EVAL_SEED_BASE, eval_seeds
@@ -202,6 +203,29 @@ def _run_chunk(
     return out
 
 
+def _map_in_workers(jobs: list[tuple]) -> list[dict[str, list[dict]]]:
+    """:func:`_run_chunk` of each job, each in its own spawned worker process.
+
+    On any exception or signal here (Ctrl-C, SIGTERM through :func:`pamerge.interrupt.terminate_raises`)
+    the workers are terminated at once rather than waited for: they ignore SIGINT and exit through their
+    ``finally`` blocks on the SIGTERM ``terminate`` sends (:func:`pamerge.interrupt.worker_init`), so
+    their SUMO folders go too, and a second Ctrl-C cannot interrupt the stopping
+    (:func:`pamerge.interrupt.signals_held`).
+    """
+    with terminate_raises():  # also for callers outside the CLI: SIGTERM stops the workers too
+        pool = mp.get_context("spawn").Pool(len(jobs), initializer=worker_init)
+        try:
+            parts = pool.map(_run_chunk, jobs)
+        except BaseException:
+            with signals_held():
+                pool.terminate()
+                pool.join()
+            raise
+        pool.close()  # close + join (not terminate) once every job is done: no leaked semaphores
+        pool.join()
+    return parts
+
+
 def run_policies(
     specs: Sequence[PolicySpec],
     preset: Preset,
@@ -244,12 +268,7 @@ def run_policies(
                 f"on_episode = {on_episode!r} cannot be sent to worker processes (workers = "
                 f"{workers}): use a module-level function, or workers = 1 ({err})"
             ) from None
-        pool = mp.get_context("spawn").Pool(len(jobs))
-        try:
-            parts = pool.map(_run_chunk, jobs)
-        finally:
-            pool.close()  # close + join (not the context manager's terminate): no leaked semaphores
-            pool.join()
+        parts = _map_in_workers(jobs)
     merged: dict[str, list[dict]] = {}
     for part in parts:
         for key, rows in part.items():

@@ -23,6 +23,7 @@ import functools
 import json
 import math
 import os
+import socket
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -32,12 +33,14 @@ from typing import Any
 from pamerge.algorithms import ALGOS
 from pamerge.checkpoint import check_writable_dir, load_checkpoint
 from pamerge.config import Preset
+from pamerge.interrupt import keep_handlers, signals_held
 from pamerge.run_folder import CHECKPOINT, POLICY, RunConfig, read_config
-from pamerge.seeds import check_seed
+from pamerge.seeds import EVAL_SEED_BASE, VALIDATION_SEED_BASE, check_seed
 
 __all__ = [
     "RunSpec",
     "CHECKPOINT_KINDS",
+    "MAX_SEEDS",
     "parse_seeds",
     "parse_names",
     "run_config",
@@ -46,6 +49,9 @@ __all__ = [
     "sweep",
     "summary_markdown",
 ]
+
+MAX_SEEDS = 10_000
+"""Most training seeds one sweep takes (each is a run: more is a typo, not a plan)."""
 
 CHECKPOINT_KINDS = {"final": "policy.pt", "best": "best.pt"}
 """Which file of a run the evaluation uses: ``final`` (default, as the shipped evaluation) or ``best``."""
@@ -68,7 +74,7 @@ class RunSpec:
 def parse_seeds(text: str) -> list[int]:
     """``"0-9"`` (inclusive range), ``"0,2,5"`` or a mix (``"0-3,7"``) -> sorted unique seeds; ``ValueError``
     naming the bad part otherwise."""
-    seeds: set[int] = set()
+    parts: list[tuple[int, int]] = []  # (low, high), ends included
     for part in str(text).split(","):
         part = part.strip()
         try:
@@ -77,17 +83,25 @@ def parse_seeds(text: str) -> list[int]:
                 lo, hi = int(lo_s), int(hi_s)
                 if hi < lo:
                     raise ValueError
-                seeds.update(range(lo, hi + 1))
             else:
-                seeds.add(int(part))
+                lo = hi = int(part)
         except ValueError:
             raise ValueError(
                 f"--seeds = {text!r} is invalid at {part!r}: give seeds like 0-9 (a range, ends "
                 f"included), 0,2,5 or 0-3,7"
             ) from None
-    for s in seeds:
-        check_seed(s, "--seeds value")
-    return sorted(seeds)
+        check_seed(lo, "--seeds value")
+        check_seed(hi, "--seeds value")
+        parts.append((lo, hi))
+    count = sum(
+        hi - lo + 1 for lo, hi in parts
+    )  # an upper bound (overlaps counted twice), before building
+    if count > MAX_SEEDS:
+        raise ValueError(
+            f"--seeds = {text!r} is invalid: {count:,} seeds, each a training run; a sweep takes at "
+            f"most {MAX_SEEDS:,}"
+        )
+    return sorted({s for lo, hi in parts for s in range(lo, hi + 1)})
 
 
 def parse_names(text: str | Sequence[str], allowed: Sequence[str], what: str) -> list[str]:
@@ -160,6 +174,35 @@ def import_ray() -> Any:
     return ray
 
 
+CANCEL_WAIT = 20.0
+"""Seconds an interrupted sweep waits for its cancelled tasks to stop before it shuts Ray down."""
+ADDRESS_TIMEOUT = 10.0
+"""Seconds to wait for a Ray cluster's head to accept a connection (``--address``)."""
+
+
+def _check_address(address: str, timeout: float = ADDRESS_TIMEOUT) -> None:
+    """A ``RuntimeError`` naming ``address`` unless something accepts a TCP connection there within
+    ``timeout`` s: ``ray.init`` retries an address nobody answers at for ever. ``auto`` and ``local``
+    (Ray finds or starts the cluster itself) are left to Ray."""
+    if address in ("auto", "local"):
+        return
+    where = address.removeprefix("ray://")
+    host, _, port = where.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(
+            f"--address = {address!r} is invalid: give the head node's HOST:PORT (ray start --head "
+            f"prints it), ray://HOST:PORT, or auto"
+        )
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as err:
+        why = f"no answer within {timeout:g} s" if isinstance(err, TimeoutError) else err.strerror
+        raise RuntimeError(
+            f"--address = {address!r}: no Ray cluster answers there ({why or err}); start one with "
+            f"`ray start --head`, or leave --address out for a local Ray"
+        ) from None
+
+
 # -- what runs on a Ray worker ---------------------------------------------------------------------------
 
 
@@ -224,22 +267,27 @@ def _drain(
     failed: dict[str, BaseException] = {}
     total, t0 = len(pending), time.perf_counter()
     refs = list(pending)
-    while refs:
-        ready, refs = ray.wait(refs, num_returns=1)
-        name = pending[ready[0]]
-        try:
-            done[name] = ray.get(ready[0])
-            status = "ok"
-        except Exception as err:
-            failed[name] = getattr(err, "cause", None) or err
-            status = (
-                f"FAILED ({type(failed[name]).__name__}: {str(failed[name]).splitlines()[0][:160]})"
-            )
-        if progress:
-            report(
-                f"[sweep] {what} {len(done) + len(failed)}/{total} done ({time.perf_counter() - t0:.0f} s): "
-                f"{show(name)} {status}"
-            )
+    try:
+        while refs:
+            ready, refs = ray.wait(refs, num_returns=1)
+            name = pending[ready[0]]
+            try:
+                done[name] = ray.get(ready[0])
+                status = "ok"
+            except Exception as err:
+                failed[name] = getattr(err, "cause", None) or err
+                status = f"FAILED ({type(failed[name]).__name__}: {str(failed[name]).splitlines()[0][:160]})"
+            if progress:
+                report(
+                    f"[sweep] {what} {len(done) + len(failed)}/{total} done ({time.perf_counter() - t0:.0f} s): "
+                    f"{show(name)} {status}"
+                )
+    except BaseException:  # Ctrl-C, SIGTERM: the running tasks stop through their finally blocks
+        with signals_held():  # (their SUMO folders go) before ray.shutdown ends their processes
+            for ref in refs:
+                ray.cancel(ref)
+            ray.wait(refs, num_returns=len(refs), timeout=CANCEL_WAIT)
+        raise
     return done, failed
 
 
@@ -292,8 +340,15 @@ def sweep(
         raise ValueError(
             f"--checkpoint-kind = {checkpoint!r} is invalid: choose from {list(CHECKPOINT_KINDS)}"
         )
-    if isinstance(eval_episodes, bool) or not isinstance(eval_episodes, int) or eval_episodes < 0:
-        raise ValueError(f"--eval-episodes = {eval_episodes!r} is invalid: must be an integer >= 0")
+    held_out = VALIDATION_SEED_BASE - EVAL_SEED_BASE  # how many held-out scenarios there are
+    if (
+        isinstance(eval_episodes, bool)
+        or not isinstance(eval_episodes, int)
+        or not 0 <= eval_episodes <= held_out
+    ):
+        raise ValueError(
+            f"--eval-episodes = {eval_episodes!r} is invalid: must be an integer in [0, {held_out:,}]"
+        )
     total = episodes if episodes is not None else preset.train.episodes
     if total < 1:
         raise ValueError(f"--episodes = {total} is invalid: must be >= 1")
@@ -315,14 +370,18 @@ def sweep(
     started_here = not ray.is_initialized()
     if started_here:
         t0 = time.perf_counter()
-        if address:
-            ray.init(address=address, log_to_driver=True)
-        else:
-            ray.init(
-                num_cpus=num_cpus or os.cpu_count() or 1,
-                include_dashboard=False,
-                object_store_memory=128 * 2**20,
-            )  # the tasks pass paths and small dicts, not arrays
+        with (
+            keep_handlers()
+        ):  # ray.init makes SIGTERM sys.exit(15): keep the CLI's (exit status 143)
+            if address:
+                _check_address(address)
+                ray.init(address=address, log_to_driver=True)
+            else:
+                ray.init(
+                    num_cpus=num_cpus or os.cpu_count() or 1,
+                    include_dashboard=False,
+                    object_store_memory=128 * 2**20,
+                )  # the tasks pass paths and small dicts, not arrays
         if progress:
             report(
                 f"[sweep] Ray {'at ' + address if address else 'started locally'} in "
