@@ -203,8 +203,20 @@ class ScenarioConfig:
             _positive(self, name)
         _positive(self, "v_min", allow_zero=True)
         _integer(self, "highway_lanes", 1, 8)
-        _integer(self, "window", 0, 1000)
+        _integer(
+            self, "window", 1, 1000
+        )  # w + 1 >= 2 steps: attention over one step is no attention
         _integer(self, "max_steps", 1)
+        if self.depart_max > self.max_steps * self.step_length * (1 + 1e-9):
+            _fail(
+                self,
+                "depart_max",
+                self.depart_max,
+                f"must be <= the episode's length max_steps * step_length = "
+                f"{self.max_steps * self.step_length:g} s (a vehicle departing later never enters)",
+            )
+        if self.v_min >= self.v_max:
+            _fail(self, "v_min", self.v_min, f"must be below v_max = {self.v_max} m/s")
         if not 0.0 < self.merge_position < self.highway_length:
             _fail(
                 self,
@@ -421,6 +433,14 @@ class TrainConfig:
         ):
             _integer(self, name, 1)
         _integer(self, "learning_starts", 0)
+        if self.buffer_size <= max(self.learning_starts, 1):  # it holds buffer_size - 1 transitions
+            _fail(
+                self,
+                "buffer_size",
+                self.buffer_size,
+                f"must be > learning_starts = {self.learning_starts} (and >= 2): the replay holds at "
+                f"most buffer_size - 1 transitions, and updates start at learning_starts",
+            )
         _integer(self, "validation_episodes", 0, 1_000)
         if not 0.0 <= self.gamma <= 1.0:
             _fail(self, "gamma", self.gamma, "must be in [0, 1]")

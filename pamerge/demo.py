@@ -35,10 +35,11 @@ def demo(
     ``episodes`` overrides the preset's training episodes; ``eval_episodes`` held-out scenarios per
     policy (two worker processes); ``report`` receives the progress lines and the summary table.
     """
-    from pamerge.evaluate import PolicySpec, evaluate, write_json
+    from pamerge.evaluate import PolicySpec, check_episodes, evaluate, write_json
     from pamerge.plots import evaluation_comparison, summary_table, training_curves
     from pamerge.train import train
 
+    check_episodes(eval_episodes, "--eval-episodes")  # before the training, not after it
     config, out = get_preset(preset), check_writable_dir(out, "--out")
     t0 = time.perf_counter()
     runs = {}

@@ -61,13 +61,15 @@ from pamerge.env import MergeEnv
 from pamerge.interrupt import signals_held, terminate_raises, worker_init
 from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
-from pamerge.seeds import EVAL_SEED_BASE, eval_seeds
+from pamerge.seeds import EVAL_SEED_BASE, VALIDATION_SEED_BASE, eval_seeds
 from pamerge.sim import Snapshot
 from pamerge.stats import confidence_interval, paired_difference  # re-exported: notebooks use them
 
 __all__ = [
     "PolicySpec",
     "EVAL_SEED_BASE",
+    "HELD_OUT",
+    "check_episodes",
     "SUMMARY_METRICS",
     "EpisodeHook",
     "run_episode",
@@ -157,6 +159,25 @@ EpisodeHook = Callable[[MergeEnv, PolicySpec, dict[str, Any]], None]
 the episode's last step; it adds fields to the episode ``row`` in place (e.g.
 :func:`pamerge.collisions.add_causes`). With ``workers > 1`` it runs in the worker processes, so it must
 be picklable: a module-level function, not a lambda or closure."""
+
+
+HELD_OUT = VALIDATION_SEED_BASE - EVAL_SEED_BASE
+"""How many held-out scenarios there are (seeds ``EVAL_SEED_BASE + k``, below the validation seeds)."""
+
+
+def check_episodes(episodes: object, name: str = "episodes", minimum: int = 1) -> int:
+    """``episodes`` (how many held-out scenarios to evaluate on) as an int, or ``ValueError`` naming
+    ``name``: an integer in ``[minimum, HELD_OUT]``. Commands that train first check it before."""
+    if (
+        isinstance(episodes, bool)
+        or not isinstance(episodes, int)
+        or not minimum <= episodes <= HELD_OUT
+    ):
+        raise ValueError(
+            f"{name} = {episodes!r} is invalid: must be an integer in [{minimum}, {HELD_OUT:,}] "
+            f"(held-out scenarios)"
+        )
+    return episodes
 
 
 def _check_workers(workers: object) -> int:
@@ -430,8 +451,7 @@ def evaluate(
     random, actions.) ``on_episode`` (:data:`EpisodeHook`) adds fields to the rows of the preset
     criterion's run, not to the reruns.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes = {episodes!r} is invalid: must be an integer >= 1")
+    check_episodes(episodes)
     _check_workers(workers)
     if isinstance(criteria, str):
         criteria = (criteria,)

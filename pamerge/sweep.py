@@ -35,7 +35,7 @@ from pamerge.checkpoint import check_writable_dir, load_checkpoint
 from pamerge.config import Preset
 from pamerge.interrupt import keep_handlers, signals_held
 from pamerge.run_folder import CHECKPOINT, POLICY, RunConfig, read_config
-from pamerge.seeds import EVAL_SEED_BASE, VALIDATION_SEED_BASE, check_seed
+from pamerge.seeds import check_seed
 
 __all__ = [
     "RunSpec",
@@ -326,7 +326,7 @@ def sweep(
     ``seeds.png`` in ``out``. A failed training task raises ``RuntimeError`` naming every failed run,
     after the others have finished.
     """
-    from pamerge.evaluate import PolicySpec, write_json
+    from pamerge.evaluate import PolicySpec, check_episodes, write_json
     from pamerge.policies import POLICY_NAMES
 
     algos = parse_names(algos, ALGOS, "--algo")
@@ -340,15 +340,7 @@ def sweep(
         raise ValueError(
             f"--checkpoint-kind = {checkpoint!r} is invalid: choose from {list(CHECKPOINT_KINDS)}"
         )
-    held_out = VALIDATION_SEED_BASE - EVAL_SEED_BASE  # how many held-out scenarios there are
-    if (
-        isinstance(eval_episodes, bool)
-        or not isinstance(eval_episodes, int)
-        or not 0 <= eval_episodes <= held_out
-    ):
-        raise ValueError(
-            f"--eval-episodes = {eval_episodes!r} is invalid: must be an integer in [0, {held_out:,}]"
-        )
+    check_episodes(eval_episodes, "--eval-episodes", minimum=0)  # before any training, not after
     total = episodes if episodes is not None else preset.train.episodes
     if total < 1:
         raise ValueError(f"--episodes = {total} is invalid: must be >= 1")

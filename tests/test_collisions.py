@@ -86,7 +86,7 @@ def test_real_rear_end_is_classified(backend: str, spec: Callable[..., object]) 
     from pamerge.config import ScenarioConfig
     from pamerge.env import MergeEnv
 
-    env = MergeEnv(ScenarioConfig(n_vehicles=2, max_steps=300), backend=backend)
+    env = MergeEnv(ScenarioConfig(n_vehicles=2, depart_max=10.0, max_steps=300), backend=backend)
     try:
         env.reset(
             seed=0, options={"vehicles": [spec(0, "HW", 0, 0.0, 5.0), spec(1, "HW", 0, 3.0, 25.0)]}

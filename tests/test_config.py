@@ -56,7 +56,7 @@ def test_train_defaults_are_table_i() -> None:
 
 
 def test_obs_dim_follows_window() -> None:
-    assert ScenarioConfig(window=0).obs_dim == 12
+    assert ScenarioConfig(window=1).obs_dim == 20
     assert ScenarioConfig(window=4, n_vehicles=3).state_dim == 3 * 44
 
 
@@ -153,6 +153,60 @@ def test_bad_train_and_model_values_name_the_field(kind: type, field: str, value
 def test_eps_min_above_start_is_rejected() -> None:
     with pytest.raises(ValueError, match="eps_min"):
         TrainConfig(eps_start=0.1, eps_min=0.2)
+
+
+CROSS_CASES = [
+    # (settings that would train nothing or fail late, the error naming the field and what is allowed)
+    (
+        lambda: TrainConfig(buffer_size=10, learning_starts=64),  # 0 updates, exit 0
+        "TrainConfig.buffer_size = 10 is invalid: must be > learning_starts = 64",
+    ),
+    (
+        lambda: TrainConfig(buffer_size=64, learning_starts=64),  # holds 63 transitions at most
+        "TrainConfig.buffer_size = 64 is invalid: must be > learning_starts = 64",
+    ),
+    (
+        lambda: TrainConfig(buffer_size=1, learning_starts=0),  # failed later, naming `capacity`
+        "TrainConfig.buffer_size = 1 is invalid: must be > learning_starts = 0 (and >= 2)",
+    ),
+    (
+        lambda: ScenarioConfig(window=0),  # failed in the attention statistics
+        "ScenarioConfig.window = 0 is invalid: must be an integer in [1, 1000]",
+    ),
+    (
+        lambda: ScenarioConfig(v_min=100),
+        "ScenarioConfig.v_min = 100 is invalid: must be below v_max = 30.0 m/s",
+    ),
+    (
+        lambda: ScenarioConfig(v_min=30.0, v_max=30.0),
+        "ScenarioConfig.v_min = 30.0 is invalid: must be below v_max",
+    ),
+    (
+        lambda: ScenarioConfig(depart_max=1000.0, max_steps=200),  # every episode empty, exit 0
+        "ScenarioConfig.depart_max = 1000.0 is invalid: must be <= the episode's length max_steps * "
+        "step_length = 20 s",
+    ),
+    (
+        lambda: Preset.from_dict({"scenario": {"depart_max": 50.0, "max_steps": 400}}),  # --set
+        "ScenarioConfig.depart_max = 50.0 is invalid",
+    ),
+]
+
+
+@pytest.mark.parametrize("build, message", CROSS_CASES)
+def test_settings_that_train_nothing_are_refused_naming_the_field(build, message: str) -> None:
+    with pytest.raises(ValueError) as info:
+        build()
+    assert message in str(info.value)
+
+
+def test_the_cross_checks_accept_their_limits_and_every_preset() -> None:
+    assert TrainConfig(buffer_size=65, learning_starts=64).buffer_size == 65
+    assert TrainConfig(buffer_size=2, learning_starts=0).buffer_size == 2
+    assert ScenarioConfig(window=1).window == 1
+    assert ScenarioConfig(depart_max=100.0, max_steps=1000).depart_max == 100.0  # the paper: equal
+    for p in PRESETS.values():
+        assert Preset.from_dict(p.to_dict()) == p
 
 
 # -- bad environment arguments ---------------------------------------------------------------------

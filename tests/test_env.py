@@ -267,7 +267,7 @@ def test_every_step_follows_the_end_rule(pad_absent: bool) -> None:
 
 # -- dynamics --------------------------------------------------------------------------------------
 def test_accelerations_are_applied_exactly(spec: Callable[..., VehicleSpec]) -> None:
-    env = MergeEnv(ScenarioConfig(n_vehicles=2, max_steps=500))
+    env = MergeEnv(ScenarioConfig(n_vehicles=2, depart_max=10.0, max_steps=500))
     try:
         env.reset(seed=0, options={"vehicles": [spec(0, speed=10.0), spec(1, lane=1, speed=0.5)]})
         v0 = env.last_state.snapshot.v.copy()
@@ -326,7 +326,7 @@ def test_forced_rear_end_collision_ends_the_episode(spec: Callable[..., VehicleS
 
 def test_collision_inside_the_merge_junction_is_detected(spec: Callable[..., VehicleSpec]) -> None:
     """A lane-0 vehicle and a merge-road vehicle reach the merge point together (both 20 m/s)."""
-    env = MergeEnv(ScenarioConfig(n_vehicles=2, max_steps=400))
+    env = MergeEnv(ScenarioConfig(n_vehicles=2, depart_max=10.0, max_steps=400))
     try:
         env.reset(
             seed=0,

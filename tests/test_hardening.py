@@ -516,7 +516,7 @@ def test_step_after_the_end_raises_and_counts_nothing(env: MergeEnv) -> None:
 
 def test_reset_that_is_already_over_warns(spec: Callable) -> None:
     """max_steps (2 s) ends before the only vehicle departs (5 s): said at reset, and step() refuses."""
-    e = MergeEnv(ScenarioConfig(n_vehicles=1, max_steps=20))
+    e = MergeEnv(ScenarioConfig(n_vehicles=1, depart_max=2.0, max_steps=20))
     try:
         with pytest.warns(
             RuntimeWarning, match=r"episode is over at reset\(\).*first departure at 5 s"

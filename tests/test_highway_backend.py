@@ -185,7 +185,7 @@ def test_hand_built_situation_s_road_lane(spec: Spec) -> None:
 
 
 def test_merge_env_neighbours_on_hand_built_situation(spec: Spec) -> None:
-    cfg = ScenarioConfig(n_vehicles=4, max_steps=200)
+    cfg = ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=200)
     vehicles = [
         spec(0, "M", speed=25.0),
         spec(1, "M", depart=1.0),

@@ -216,7 +216,7 @@ def test_neighbours_and_history_in_sumo(spec: Callable[..., VehicleSpec]) -> Non
     The ramp starts 100 m ahead of the highway start, so veh01 reaches the merge point (t = 10 s)
     when veh00 is at x = 100: then it becomes veh00's front and nobody has an opposite any more.
     """
-    cfg = ScenarioConfig(n_vehicles=4, max_steps=400)
+    cfg = ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=400)
     env = MergeEnv(cfg)
     vehicles = [spec(0, "HW", 0), spec(1, "M", 0), spec(2, "HW", 1), spec(3, "HW", 0, depart=2.0)]
     try:

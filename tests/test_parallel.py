@@ -78,7 +78,12 @@ def test_parallel_run_does_the_sequential_number_of_updates_and_is_recorded(tmp_
 @pytest.mark.slow
 def test_first_episode_is_the_sequential_one_when_no_update_falls_in_it(tmp_path):
     # Same initial weights and the same exploration stream: before any update both schedules act alike.
-    late = replace(FAST, train=replace(FAST.train, learning_starts=10_000, validation_episodes=0))
+    late = replace(
+        FAST,
+        train=replace(
+            FAST.train, learning_starts=10_000, buffer_size=10_001, validation_episodes=0
+        ),
+    )
     seq = train(late, "pa-qmix", 5, tmp_path / "seq", episodes=2, progress=False)
     par = train(late, "pa-qmix", 5, tmp_path / "par", episodes=2, progress=False, parallel=True)
     assert _rows(seq) == _rows(par)  # no update at all: the two runs are the same run
