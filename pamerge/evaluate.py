@@ -32,8 +32,7 @@ its minGap reports; that is close but not exact (an overlap can be found one ste
 * under the default ``"overlap"`` criterion, ``collisions_mingap`` is what an evaluation
   with ``collision_criterion="mingap"`` reports as ``collisions``: every minGap violation comes no
   later than the overlap it precedes, the two runs are the same up to the first one, and there the
-  mingap run ends. (For the random policy this holds episode by episode given its draws; a mingap
-  evaluation would draw less per episode, so its later episodes would be other, equally random ones.)
+  mingap run ends. (The random policy too: it draws each episode's actions from its scenario seed.)
 * under ``"mingap"``, ``collisions_overlap`` counts only the overlaps up to the first minGap
   violation, where the episode ends: a lower bound on what an ``"overlap"`` run reports, which would
   drive on. Evaluate twice for the exact figure.
@@ -211,7 +210,10 @@ def _run_chunk(
                         env.close()  # libsumo: one simulation per process
                         env = None
                     env = make_env(policy, preset.scenario, preset.reward, backend)
+                start_episode = getattr(policy, "start_episode", None)  # the random policy's
                 for s in seeds:
+                    if start_episode is not None:
+                        start_episode(s)
                     row = run_scored_episode(env, policy, s)
                     row["source"] = spec.checkpoint or spec.name  # which checkpoint (training seed)
                     if on_episode is not None:
@@ -263,7 +265,9 @@ def run_policies(
     the sweep's evaluation tasks run through it). A row is :func:`run_scored_episode`'s metrics, its
     ``source`` (the checkpoint, or the name of a policy without one) and what ``on_episode`` (see
     :data:`EpisodeHook`) adds. Each spec's policy is built once per process (``seed=0``) and runs the
-    seeds in order. libsumo runs one simulation per process, so a process holds one env at a time,
+    seeds in order; a policy with a ``start_episode(scenario_seed)`` method (the random one) is given
+    each episode's scenario seed first, so every row depends on its scenario alone and the result is
+    the same for any ``workers``. libsumo runs one simulation per process, so a process holds one env at a time,
     rebuilt only when the controller or scenario changes between specs, and ``workers > 1`` splits the
     seeds between that many spawned subprocesses (worker ``k`` runs ``seeds[k::workers]``). Rows of
     specs sharing a label (several checkpoints of one algorithm) stay in spec order within a seed.
@@ -447,8 +451,8 @@ def evaluate(
     ``collisions_<criterion>``. The episodes run under the preset's ``collision_criterion``; each other
     criterion named runs them all again under it (SUMO only; twice the time) and its ``collisions``
     fill that column, row by row (:func:`merge_results` with ``columns``). The other metrics stay the
-    preset criterion's. (A random policy draws on across episodes, so its rerun faces other, equally
-    random, actions.) ``on_episode`` (:data:`EpisodeHook`) adds fields to the rows of the preset
+    preset criterion's (the random policy's rerun draws the same actions: they come from the scenario
+    seed). ``on_episode`` (:data:`EpisodeHook`) adds fields to the rows of the preset
     criterion's run, not to the reruns.
     """
     check_episodes(episodes)

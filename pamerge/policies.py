@@ -188,14 +188,21 @@ class BlindIDMPolicy(_SameScenario):
 
 
 class RandomPolicy(_SameScenario):
-    """Uniformly random accelerations, seeded."""
+    """Uniformly random accelerations, seeded; per episode once :meth:`start_episode` is called."""
 
     name = "random"
     controller = "rl"
 
     def __init__(self, seed: int = 0, n_actions: int = len(ACCELERATIONS)) -> None:
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.n_actions = n_actions
+
+    def start_episode(self, scenario_seed: int) -> None:
+        """Draw the coming episode's actions from ``(seed, scenario_seed)``, so they depend on the
+        scenario alone, not on which process runs it or what ran before (evaluation calls this before
+        every episode: its rows are the same for any number of workers)."""
+        self.rng = np.random.default_rng([self.seed, scenario_seed])
 
     def act(self, state: SlotState) -> Decision:
         """A uniform action for every agent (drawn in ``state.agents`` order)."""

@@ -143,9 +143,20 @@ def test_merge_results_adds_other_policies_or_fills_columns():
 @pytest.mark.slow
 def test_evaluate_in_two_worker_processes_gives_the_same_numbers(policy_file):
     specs = [PolicySpec("pa-qmix", str(policy_file)), PolicySpec("idm")]
-    one = evaluate(specs, QUICK, 2, progress=False, on_episode=_steps)
-    two = evaluate(specs, QUICK, 2, workers=2, progress=False, on_episode=_steps)
+    specs += [PolicySpec("idm-blind"), PolicySpec("random")]
+    one = evaluate(specs, QUICK, 3, progress=False, on_episode=_steps)
+    two = evaluate(specs, QUICK, 3, workers=2, progress=False, on_episode=_steps)
     assert one["episodes"] == two["episodes"] and "hooked" in one["episodes"]["idm"][0]
+    assert set(one["episodes"]) == {"pa-qmix", "idm", "idm-blind", "random"}
+
+
+def test_a_random_episode_depends_on_its_scenario_alone():
+    """The random baseline draws each episode's actions from (its seed, the scenario seed): a scenario
+    gives the same row whichever episodes ran before it in the process (a worker's share of them)."""
+    seeds = eval_seeds(3)
+    alone = run_policies([PolicySpec("random")], QUICK, seeds[2:], progress=False)["random"]
+    after = run_policies([PolicySpec("random")], QUICK, seeds, progress=False)["random"]
+    assert after[2] == alone[0]
 
 
 def test_policy_names_and_checkpoints_are_checked(policy_file, tmp_path):
