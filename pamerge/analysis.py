@@ -59,6 +59,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ENCODERS",
+    "AttentionDiverged",
     "SITUATIONS",
     "AttentionMetrics",
     "EpisodeAttention",
@@ -83,6 +84,12 @@ ENCODERS = ("front", "opposite")
 SITUATIONS = ("merge", "follow", "free")
 """Labels of :func:`situation_labels`: with an opposite vehicle (approaching the merge beside a vehicle on
 the other road), with only a front vehicle, with neither."""
+
+
+class AttentionDiverged(FloatingPointError):
+    """A network's attention weights came out NaN or infinite: its parameters diverged (raised by
+    :meth:`EpisodeAttention.add`, so training reports divergence, not bad input). The CLI reports it
+    as it does :class:`pamerge.train.TrainingDiverged`."""
 
 
 def _as_weights(weights: Any) -> np.ndarray:
@@ -223,7 +230,17 @@ class EpisodeAttention:
         if attention is None:
             return
         for enc in ENCODERS:
-            a = _as_weights(attention[enc])  # (N, H, T, T)
+            raw = attention[enc]
+            if hasattr(raw, "detach"):  # a torch tensor, as the network gives it
+                raw = raw.detach().cpu().numpy()
+            if not np.isfinite(
+                raw
+            ).all():  # a softmax of finite numbers is finite: the weights went
+                raise AttentionDiverged(  # NaN or inf in the last update
+                    f"the {enc} encoder's attention weights became NaN or infinite: the network's "
+                    f"parameters diverged; stopped. Try a lower lr or a reward_scale < 1"
+                )
+            a = _as_weights(raw)  # (N, H, T, T)
             mask = np.asarray(masks[enc], dtype=bool)
             if mask.shape != a.shape[:-3]:
                 raise ValueError(

@@ -381,6 +381,7 @@ def _stopped(a: argparse.Namespace) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``pamerge`` console script; returns the exit status (130 after Ctrl-C, 143
     after SIGTERM: :mod:`pamerge.interrupt`)."""
+    from pamerge.analysis import AttentionDiverged
     from pamerge.checkpoint import CheckpointError
     from pamerge.interrupt import SIGINT_STATUS, SIGTERM_STATUS, sigterm_seen, terminate_raises
     from pamerge.qmix import TrainingDiverged
@@ -406,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return SIGTERM_STATUS if term else SIGINT_STATUS
         if a.debug or not isinstance(err, Exception):
             raise
-        if isinstance(err, TrainingDiverged):
+        if isinstance(err, (TrainingDiverged, AttentionDiverged)):
             print(f"pamerge: training stopped: {err}", file=sys.stderr)
             return 1
         if isinstance(

@@ -135,6 +135,28 @@ def test_episode_entropy_averages_only_over_agents_that_had_the_neighbour():
         acc.add(att, {"front": np.ones(2, bool), "opposite": np.ones(n, bool)})
 
 
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_attention_in_an_episode_is_divergence_not_bad_input(value):
+    """A network whose weights went NaN in an update gives NaN attention: training must report it as
+    divergence (exit 1, "training stopped"), not as invalid input (exit 2)."""
+    att = {"front": uniform(2), "opposite": uniform(2)}
+    att["opposite"][1, 0, 3, 4] = value
+    masks = {"front": np.ones(2, bool), "opposite": np.zeros(2, bool)}
+    with pytest.raises(analysis.AttentionDiverged, match="opposite encoder's attention weights"):
+        EpisodeAttention().add({k: torch.from_numpy(v) for k, v in att.items()}, masks)
+    assert not issubclass(analysis.AttentionDiverged, ValueError)
+
+
+@pytest.mark.slow
+def test_a_diverging_pa_qmix_run_says_training_stopped(tmp_path, capsys):
+    from pamerge.cli import main
+
+    argv = ["train", "--preset", "tiny", "--set", "train.lr=20", "--out", str(tmp_path / "run")]
+    assert main([*argv, "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("pamerge: training stopped: ") and "diverged" in err, err
+
+
 @pytest.fixture(scope="module")
 def tiny_trace():
     """A real tiny SUMO episode of a fresh PA-QMIX network, with its per-step attention and masks."""
