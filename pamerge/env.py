@@ -69,7 +69,14 @@ from pettingzoo import ParallelEnv
 
 from pamerge.backends import make_simulator  # also pamerge.env.make_simulator, for one release
 from pamerge.config import BACKENDS, Preset, RewardWeights, ScenarioConfig, get_preset
-from pamerge.env_checks import check_init, check_vehicles, dict_actions, short, slot_actions
+from pamerge.env_checks import (
+    check_init,
+    check_simulator,
+    check_vehicles,
+    dict_actions,
+    short,
+    slot_actions,
+)
 from pamerge.metrics import EpisodeMetrics
 from pamerge.observation import NONE, KinematicHistory, neighbours
 from pamerge.reward import TERMS, reward_terms, step_sums, total_reward
@@ -157,6 +164,8 @@ class MergeEnv(ParallelEnv):
         :data:`pamerge.config.PRESETS` or a :class:`~pamerge.config.Preset`) gives the scenario and the
         reward weights at once, instead of ``scenario`` and ``reward``."""
         check_init(scenario, reward, seed, pad_absent, preset)
+        if simulator is not None:
+            check_simulator(simulator)
         if preset is not None:
             p = get_preset(preset) if isinstance(preset, str) else preset
             scenario, reward = p.scenario, p.reward
@@ -236,6 +245,7 @@ class MergeEnv(ParallelEnv):
         self._agents_made: tuple[list[str] | None, bytes] = (None, b"")
         self._alive_cache: tuple[bytes, list[str]] = (b"", [])  # _alive_names, by alive mask
         self._reward = 0.0  # r(t) of the last simulation step (_advance)
+        self._failed_start: str | None = None  # why the last reset's simulator start failed
         self.last_state: SlotState | None = None
         """What the last ``reset``/``step`` produced, as a slot-indexed :class:`~pamerge.state.SlotState`."""
 
@@ -260,17 +270,18 @@ class MergeEnv(ParallelEnv):
         ``options={"vehicles": [VehicleSpec, ...]}`` replaces the sampled vehicles by hand-built ones
         (one per slot ``0..N-1``), for tests and lessons that need known positions and speeds.
         """
-        seed, vehicles = self._reset_args(
-            seed, options
-        )  # every check first: a bad reset changes nothing
-        self.episode_seed = seed
-        cfg = self.scenario
-        self.vehicles = (
-            vehicles if vehicles is not None else sample_vehicles(cfg, np.random.default_rng(seed))
-        )
-        self.snapshot = self.sim.start(
-            self.vehicles, sim_seed(self.episode_seed), controlled=self.controller == "rl"
-        )
+        stream = (self.stream_seed, self._seeds, self._seeds.bit_generator.state)
+        seed, vehicles = self._reset_args(seed, options)  # every check first: a refused reset
+        cfg = self.scenario  # changes nothing
+        if vehicles is None:
+            vehicles = sample_vehicles(cfg, np.random.default_rng(seed))
+        try:
+            snapshot = self.sim.start(vehicles, sim_seed(seed), controlled=self.controller == "rl")
+        except BaseException as err:
+            self._start_failed(stream, err)
+            raise
+        self._failed_start = None
+        self.episode_seed, self.vehicles, self.snapshot = seed, vehicles, snapshot
         self.history.reset()
         self.t = 0
         self.metrics = EpisodeMetrics(cfg.step_length, cfg.v_min)
@@ -375,7 +386,13 @@ class MergeEnv(ParallelEnv):
 
     def slot(self, agent: str) -> int:
         """The fixed slot (index in ``0..N-1``) of ``agent``."""
-        return self._slot[agent]
+        try:
+            return self._slot[agent]
+        except (KeyError, TypeError):  # TypeError: an unhashable name
+            raise ValueError(
+                f"unknown agent {short(agent)}; agents are {self.possible_agents[0]}.."
+                f"{self.possible_agents[-1]}"
+            ) from None
 
     def agent_name(self, slot: int) -> str | None:
         """The agent in ``slot`` (as the ints in ``infos``: ``front``, ``opposite``); None for -1 (no vehicle)."""
@@ -471,7 +488,25 @@ class MergeEnv(ParallelEnv):
         self.stream_seed, self._seeds = seed, seed_stream(seed)
         return seed, vehicles
 
+    def _start_failed(self, stream: tuple, err: BaseException) -> None:
+        """After the simulator failed to start an episode: every field as it was before ``reset`` (the
+        scenario stream included: ``stream`` is what ``reset`` saved), the simulator stopped (it may
+        hold a half-loaded episode) and stepping refused, since the old episode's simulation is gone."""
+        self.stream_seed, self._seeds, state = stream
+        self._seeds.bit_generator.state = state
+        try:
+            self.sim.close()
+        except Exception:  # pragma: no cover - the start's own error is the one to report
+            pass
+        text = " ".join(str(err).split())[:200]
+        self._failed_start = f"{type(err).__name__}: {text}" if text else type(err).__name__
+
     def _check_running(self, call: str) -> None:
+        if self._failed_start is not None:
+            raise RuntimeError(
+                f"the last reset() failed ({self._failed_start}); the episode before it cannot go "
+                f"on (its simulation was stopped): call reset()"
+            )
         if self.episode_seed is None:
             raise RuntimeError(f"call reset() before {call}()")
         if not self.agents:

@@ -5,6 +5,7 @@ it and says what is allowed, before the env changes any state.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -14,7 +15,16 @@ from pamerge.config import PRESETS, Preset, RewardWeights, ScenarioConfig
 from pamerge.scenario import VehicleSpec
 from pamerge.seeds import check_seed
 
-__all__ = ["short", "action_index", "check_init", "check_vehicles", "dict_actions", "slot_actions"]
+__all__ = [
+    "short",
+    "action_index",
+    "check_init",
+    "check_simulator",
+    "check_vehicles",
+    "dict_actions",
+    "slot_actions",
+    "SIMULATOR_METHODS",
+]
 
 
 def short(value: Any) -> str:
@@ -76,6 +86,20 @@ def check_init(scenario: Any, reward: Any, seed: Any, pad_absent: Any, preset: A
         raise ValueError(f"pad_absent = {pad_absent!r} is invalid: must be True or False")
 
 
+SIMULATOR_METHODS = ("start", "step", "lane_shapes", "close")
+"""The methods of the :class:`pamerge.sim.Simulator` protocol, checked when a simulator is passed in."""
+
+
+def check_simulator(simulator: Any) -> None:
+    """A ready simulator for ``MergeEnv(simulator=...)``: one with every method of the protocol."""
+    missing = [m for m in SIMULATOR_METHODS if not callable(getattr(simulator, m, None))]
+    if missing:
+        raise ValueError(
+            f"simulator = {short(simulator)} is invalid: a pamerge.sim.Simulator has the methods "
+            f"{', '.join(SIMULATOR_METHODS)}; it lacks {', '.join(missing)}"
+        )
+
+
 def check_vehicles(cfg: ScenarioConfig, vehicles: Any) -> list[VehicleSpec]:
     """Hand-built vehicles for ``reset(options={"vehicles": ...})``: one valid spec per slot."""
     if not isinstance(vehicles, (list, tuple)) or not all(
@@ -85,6 +109,21 @@ def check_vehicles(cfg: ScenarioConfig, vehicles: Any) -> list[VehicleSpec]:
             f"options['vehicles'] = {short(vehicles)} is invalid: must be a list of "
             f"pamerge.scenario.VehicleSpec"
         )
+    for v in vehicles:  # types first: SUMO would refuse them mid-start (depart=inf, lane=1.5)
+        for name in ("slot", "lane"):
+            value = getattr(v, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{v}: {name} = {short(value)} is invalid: must be an integer")
+        for name in ("depart", "speed", "length"):
+            value = getattr(v, name)
+            if (
+                isinstance(value, (bool, np.bool_))
+                or not isinstance(value, (int, float, np.integer, np.floating))
+                or not math.isfinite(value)
+            ):
+                raise ValueError(
+                    f"{v}: {name} = {short(value)} is invalid: must be a finite number"
+                )
     specs = sorted(vehicles, key=lambda v: v.slot)
     if [v.slot for v in specs] != list(range(cfg.n_vehicles)):
         raise ValueError(
@@ -153,7 +192,9 @@ def slot_actions(actions: Any, cfg: ScenarioConfig, controller: str) -> np.ndarr
             f"actions must be an ({n_slots},) integer array (one action index per slot, -1 for "
             f"none); got shape {arr.shape} dtype {arr.dtype}"
         )
-    if arr.min(initial=-1) < -1 or arr.max(initial=-1) >= n:
+    if (
+        arr.min() < -1 or arr.max() >= n
+    ):  # (N,), N >= 1; no -1 literal: unsigned arrays are valid too
         raise ValueError(
             f"actions {arr.tolist()} are invalid: each must be -1 (none) or in [0, {n})"
         )
