@@ -155,6 +155,24 @@ def test_eps_min_above_start_is_rejected() -> None:
         TrainConfig(eps_start=0.1, eps_min=0.2)
 
 
+@pytest.mark.parametrize(
+    "accelerations, message",
+    [
+        (
+            ("a", "b"),
+            "ScenarioConfig.accelerations = ('a', 'b') is invalid: must be a non-empty tuple of numbers",
+        ),
+        ((True, False), "ScenarioConfig.accelerations = (True, False) is invalid"),
+        ((0.0, math.nan), "must be a finite number"),
+    ],
+    ids=["strings", "bools", "NaN"],
+)
+def test_bad_accelerations_are_refused_with_the_value_named(accelerations, message: str) -> None:
+    with pytest.raises(ValueError) as info:
+        ScenarioConfig(accelerations=accelerations)
+    assert message in str(info.value)
+
+
 CROSS_CASES = [
     # (settings that would train nothing or fail late, the error naming the field and what is allowed)
     (

@@ -6,7 +6,10 @@ determinism across runs and across libsumo/TraCI, and the checks on bad actions.
 
 from __future__ import annotations
 
+import gc
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -445,3 +448,92 @@ def test_libsumo_and_traci_give_identical_episodes() -> None:
         and lib["agents"] == tra["agents"]
     )
     assert lib["metrics"] == tra["metrics"]
+
+
+# -- the end of an episode, atomic resets, numeric infos, close() --------------------------------------
+@pytest.fixture(scope="module")
+def tiny_env() -> MergeEnv:
+    """One SUMO env of the tiny scenario for the tests below (a test's own env may take libsumo over:
+    each starts with a reset, which restarts it)."""
+    e = MergeEnv(TINY)
+    yield e
+    e.close()
+
+
+def test_step_after_the_end_raises_and_counts_nothing(tiny_env: MergeEnv) -> None:
+    tiny_env.reset(seed=4)
+    while tiny_env.agents:
+        tiny_env.step({a: KEEP for a in tiny_env.agents})
+    t, metrics = tiny_env.t, tiny_env.episode_metrics()
+    for _ in range(3):
+        with pytest.raises(RuntimeError, match=r"^episode over: call reset\(\)$"):
+            tiny_env.step({})
+        with pytest.raises(RuntimeError, match=r"^episode over: call reset\(\)$"):
+            tiny_env.step_slots(np.full(TINY.n_vehicles, KEEP))
+    assert tiny_env.t == t <= TINY.max_steps and tiny_env.episode_metrics() == metrics
+    tiny_env.reset(seed=4)  # and reset() starts a new one
+    tiny_env.step({a: KEEP for a in tiny_env.agents})
+
+
+def test_reset_that_is_already_over_warns(spec: Callable) -> None:
+    """max_steps (2 s) ends before the only vehicle departs (5 s): said at reset, and step() refuses."""
+    e = MergeEnv(ScenarioConfig(n_vehicles=1, depart_max=2.0, max_steps=20))
+    try:
+        with pytest.warns(
+            RuntimeWarning, match=r"episode is over at reset\(\).*first departure at 5 s"
+        ):
+            e.reset(seed=0, options={"vehicles": [spec(0, depart=5.0)]})
+        assert e.agents == [] and e.t == 20
+        with pytest.raises(RuntimeError, match="episode over"):
+            e.step({})
+    finally:
+        e.close()
+
+
+def test_a_refused_reset_does_not_advance_the_seed_sequence() -> None:
+    a, b = MergeEnv(TINY, seed=5, backend="highway"), MergeEnv(TINY, seed=5, backend="highway")
+    try:
+        with pytest.raises(ValueError):
+            a.reset(options={"vehicles": "junk"})
+        a.reset()
+        b.reset()
+        assert a.episode_seed == b.episode_seed
+    finally:
+        a.close()
+        b.close()
+
+
+# -- infos, names, state -------------------------------------------------------------------------------
+def test_infos_are_numbers_and_names_come_from_a_method(tiny_env: MergeEnv) -> None:
+    _, infos = tiny_env.reset(seed=1)
+    for _ in range(60):
+        _, _, _, _, infos = tiny_env.step({a: KEEP for a in tiny_env.agents})
+    for a, info in infos.items():
+        assert set(info) == {"slot", "front", "opposite", "alive", *(f"r_{t}" for t in TERMS)}
+        assert all(isinstance(v, (int, float)) for v in info.values())
+        assert tiny_env.agent_name(info["slot"]) == a
+        assert tiny_env.neighbour_names(a) == (
+            tiny_env.agent_name(info["front"]),
+            tiny_env.agent_name(info["opposite"]),
+        )
+    assert tiny_env.agent_name(-1) is None
+    assert any(info["front"] >= 0 or info["opposite"] >= 0 for info in infos.values())
+    assert tiny_env.state_space.contains(tiny_env.state())
+
+
+# -- close() -------------------------------------------------------------------------------------------
+def test_close_removes_the_sumo_folder_now_without_a_resource_warning() -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        e = MergeEnv(TINY)
+        folder = Path(e.sim._tmp.name)
+        e.reset(seed=0)
+        e.close()
+        assert not folder.exists()
+        e.reset(seed=0)  # a closed env can start again (a fresh folder) ...
+        e.step({a: KEEP for a in e.agents})
+        e.close()
+        e.close()  # ... and closing twice is fine
+        del e
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]

@@ -159,6 +159,23 @@ def test_a_random_episode_depends_on_its_scenario_alone():
     assert after[2] == alone[0]
 
 
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"workers": 0}, "workers = 0 is invalid: must be an integer >= 1"),
+        ({"workers": -3}, "workers = -3 is invalid"),
+        ({"episodes": 2.5}, "episodes = 2.5 is invalid"),
+        ({"episodes": 0}, "episodes = 0 is invalid: must be an integer in [1, 1,000,000,000]"),
+        ({"episodes": 10**10}, "episodes = 10000000000 is invalid"),
+    ],
+)
+def test_bad_counts_are_refused_with_the_value_named(kwargs, message):
+    args = {"episodes": 4, **kwargs}
+    with pytest.raises(ValueError) as info:
+        evaluate([PolicySpec("idm")], PRESETS["tiny"], args.pop("episodes"), **args)
+    assert message in str(info.value)
+
+
 def test_policy_names_and_checkpoints_are_checked(policy_file, tmp_path):
     with pytest.raises(ValueError, match="invalid"):
         make_policy("dqn")
