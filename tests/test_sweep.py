@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import csv
 import json
+import re
+import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +17,7 @@ from pamerge.cli import main
 from pamerge.config import PRESETS
 from pamerge.stats import seed_summary
 from pamerge.sweep import (
+    MAX_SEEDS,
     RunSpec,
     import_ray,
     parse_seeds,
@@ -206,6 +210,51 @@ def test_summary_markdown_reports_seeds_baselines_and_the_test():
     assert "| idm | 1 | 2 | 0.000 [0.000, 0.000] |" in text
     assert "- pa-qmix collisions per seed (seed0, seed1, seed2): 0.000, 0.500, 0.000" in text
     assert "- collisions: diff -0.833" in text and "(exact, 20 labellings)" in text
+
+
+def test_parse_seeds_counts_a_range_before_building_it():
+    assert len(parse_seeds(f"0-{MAX_SEEDS - 1}")) == MAX_SEEDS
+    with pytest.raises(ValueError, match=r"--seeds = '0-10000' is invalid: 10,001 seeds"):
+        parse_seeds(f"0-{MAX_SEEDS}")
+    with pytest.raises(ValueError, match="100,000,000 seeds, each a training run; a sweep takes"):
+        parse_seeds("0-99999999")  # built the whole set first: MemoryError after 45 s
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"eval_episodes": 10**10}, "--eval-episodes = 10000000000 is invalid: must be an integer"),
+        ({"eval_episodes": -1}, "--eval-episodes = -1 is invalid"),
+        ({"eval_episodes": 2.5}, "--eval-episodes = 2.5 is invalid"),
+    ],
+)
+def test_sweep_values_are_checked_before_ray_and_any_training(
+    monkeypatch, tmp_path, kwargs, message
+):
+    def no_ray():
+        raise AssertionError("Ray was started (and the runs trained) before the bad value was seen")
+
+    monkeypatch.setattr("pamerge.sweep.import_ray", no_ray)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        sweep(TINY, ["vqmix"], [0], tmp_path / "s", **kwargs)
+
+
+def test_an_address_nobody_answers_at_fails_in_bounded_time_naming_it(tmp_path):
+    """ray.init retried an address with nothing listening for ever; the sweep refuses it at once."""
+    with socket.socket() as s:  # a port nothing listens on once this socket is closed
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"127.0.0.1:{port}"
+    argv = ["sweep", "--preset", "tiny", "--seeds", "0", "--address", address]
+    done = subprocess.run(
+        [sys.executable, "-m", "pamerge.cli", *argv, "--out", str(tmp_path / "s")],
+        capture_output=True,
+        text=True,
+        timeout=180,  # a bound against retrying for ever; most of it is importing torch and Ray
+    )
+    assert done.returncode == 2, done.stderr
+    assert f"pamerge: error: --address = '{address}': no Ray cluster answers there" in done.stderr
+    assert "Connection refused" in done.stderr and not (tmp_path / "s" / "vqmix").exists()
 
 
 def test_parse_seeds_ranges_lists_and_errors():
