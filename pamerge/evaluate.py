@@ -229,23 +229,23 @@ def _run_chunk(
 def _map_in_workers(jobs: list[tuple]) -> list[dict[str, list[dict]]]:
     """:func:`_run_chunk` of each job, each in its own spawned worker process.
 
-    On any exception or signal here (Ctrl-C, SIGTERM through :func:`pamerge.interrupt.terminate_raises`)
+    On any exception or signal here (Ctrl-C, SIGTERM through :func:`pamerge.interrupt.terminate_raises`,
+    which :func:`run_policies` holds)
     the workers are terminated at once rather than waited for: they ignore SIGINT and exit through their
     ``finally`` blocks on the SIGTERM ``terminate`` sends (:func:`pamerge.interrupt.worker_init`), so
     their SUMO folders go too, and a second Ctrl-C cannot interrupt the stopping
     (:func:`pamerge.interrupt.signals_held`).
     """
-    with terminate_raises():  # also for callers outside the CLI: SIGTERM stops the workers too
-        pool = mp.get_context("spawn").Pool(len(jobs), initializer=worker_init)
-        try:
-            parts = pool.map(_run_chunk, jobs)
-        except BaseException:
-            with signals_held():
-                pool.terminate()
-                pool.join()
-            raise
-        pool.close()  # close + join (not terminate) once every job is done: no leaked semaphores
-        pool.join()
+    pool = mp.get_context("spawn").Pool(len(jobs), initializer=worker_init)
+    try:
+        parts = pool.map(_run_chunk, jobs)
+    except BaseException:
+        with signals_held():
+            pool.terminate()
+            pool.join()
+        raise
+    pool.close()  # close + join (not terminate) once every job is done: no leaked semaphores
+    pool.join()
     return parts
 
 
@@ -267,10 +267,11 @@ def run_policies(
     :data:`EpisodeHook`) adds. Each spec's policy is built once per process (``seed=0``) and runs the
     seeds in order; a policy with a ``start_episode(scenario_seed)`` method (the random one) is given
     each episode's scenario seed first, so every row depends on its scenario alone and the result is
-    the same for any ``workers``. libsumo runs one simulation per process, so a process holds one env at a time,
-    rebuilt only when the controller or scenario changes between specs, and ``workers > 1`` splits the
-    seeds between that many spawned subprocesses (worker ``k`` runs ``seeds[k::workers]``). Rows of
-    specs sharing a label (several checkpoints of one algorithm) stay in spec order within a seed.
+    the same for any ``workers``. libsumo runs one simulation per process, so a process holds one env
+    at a time, rebuilt only when the controller or scenario changes between specs, and ``workers > 1``
+    splits the seeds between that many spawned subprocesses (worker ``k`` runs ``seeds[k::workers]``).
+    Rows of specs sharing a label (several checkpoints of one algorithm) stay in spec order within a
+    seed. Ctrl-C or SIGTERM stops every worker and closes every env (:mod:`pamerge.interrupt`).
     """
     workers = _check_workers(workers)
     seeds = [int(s) for s in seeds]
@@ -283,9 +284,7 @@ def run_policies(
         for k in range(workers)
     ]
     jobs = [j for j in jobs if j[3]]
-    if len(jobs) == 1:
-        parts = [_run_chunk(jobs[0])]
-    else:
+    if len(jobs) > 1:
         try:
             pickle.dumps(on_episode)
         except Exception as err:  # pickle raises several types (PicklingError, AttributeError, ...)
@@ -293,7 +292,9 @@ def run_policies(
                 f"on_episode = {on_episode!r} cannot be sent to worker processes (workers = "
                 f"{workers}): use a module-level function, or workers = 1 ({err})"
             ) from None
-        parts = _map_in_workers(jobs)
+    # SIGTERM, also outside the CLI: the envs are closed, the workers stopped, and the exit is 143.
+    with terminate_raises():
+        parts = [_run_chunk(jobs[0])] if len(jobs) == 1 else _map_in_workers(jobs)
     merged: dict[str, list[dict]] = {}
     for part in parts:
         for key, rows in part.items():

@@ -46,9 +46,10 @@ def _marked(value: str) -> list[int]:
 
 
 class Command:
-    """``python -m pamerge.cli ARGV`` in its own session (as a shell runs a job) with its own TMPDIR."""
+    """``python -m pamerge.cli ARGV`` (or ``python -c script ARGV``) in its own session, as a shell
+    runs a job, with its own TMPDIR."""
 
-    def __init__(self, argv: list[str], tmp_path: Path) -> None:
+    def __init__(self, argv: list[str], tmp_path: Path, *, script: str | None = None) -> None:
         # Short: Ray puts its sockets under TMPDIR, and a socket path has at most 107 bytes.
         self.tmp = Path(tempfile.mkdtemp(prefix="pm-sig-", dir="/tmp"))
         self.mark = uuid.uuid4().hex
@@ -56,7 +57,7 @@ class Command:
         env = {**os.environ, "TMPDIR": str(self.tmp), MARK: self.mark, "OMP_NUM_THREADS": "1"}
         with open(self.log, "w") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "pamerge.cli", *argv],
+                [sys.executable, *(["-c", script] if script else ["-m", "pamerge.cli"]), *argv],
                 env=env,
                 stdout=subprocess.DEVNULL,
                 stderr=err,
@@ -104,8 +105,8 @@ class Command:
 def command(tmp_path: Path):
     made: list[Command] = []
 
-    def start(argv: list[str]) -> Command:
-        made.append(Command(argv, tmp_path))
+    def start(argv: list[str], script: str | None = None) -> Command:
+        made.append(Command(argv, tmp_path, script=script))
         return made[-1]
 
     yield start
@@ -213,6 +214,43 @@ def test_a_signal_stops_a_sweep_its_tasks_and_its_local_ray(
     assert said in err
     assert c.left() == [], "Ray's processes outlived the sweep"
     assert c.sumo_folders() == [], "the training task did not close its simulation"
+
+
+SCRIPTS = {
+    "evaluate": (
+        "import sys\n"
+        "from pamerge.config import PRESETS\n"
+        "from pamerge.evaluate import PolicySpec, evaluate\n"
+        "evaluate([PolicySpec('idm')], PRESETS['tiny'], 200, progress=False)\n"
+    ),
+    "record_episode": (
+        "import sys\n"
+        "from pamerge.config import PRESETS\n"
+        "from pamerge.env import MergeEnv\n"
+        "from pamerge.policies import make_policy\n"
+        "from pamerge.record import record_episode\n"
+        "p = PRESETS['paper']\n"
+        "env = MergeEnv(p.scenario, p.reward, controller='idm')\n"
+        "try:\n"
+        "    record_episode(make_policy('idm'), env, 1, sys.argv[1])\n"
+        "finally:\n"
+        "    env.close()\n"
+    ),
+}
+
+
+@needs_proc
+@pytest.mark.slow
+@pytest.mark.parametrize("what", sorted(SCRIPTS))
+def test_sigterm_stops_the_library_calls_outside_the_cli(
+    command, tmp_path: Path, what: str
+) -> None:
+    """A script calling evaluate() or record_episode() gets the same: envs closed, exit status 143."""
+    out = tmp_path / "episode.rrd"
+    c = command([str(out)], script=SCRIPTS[what])
+    c.wait_until(lambda: len(c.sumo_folders()) >= 1, "simulation")
+    rc, _, err = c.stop(signal.SIGTERM, group=False)
+    _assert_stopped_cleanly(c, rc, err, 143, out)
 
 
 # -- the helpers ---------------------------------------------------------------------------------------

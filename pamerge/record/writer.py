@@ -16,6 +16,7 @@ import rerun.blueprint as rrb
 from pamerge.checkpoint import atomic_write
 from pamerge.config import ScenarioConfig
 from pamerge.env import MergeEnv
+from pamerge.interrupt import terminate_raises
 from pamerge.observation import NONE
 from pamerge.policies import Policy, QMIXPolicy, load_policy, make_policy
 from pamerge.record.layout import (
@@ -540,9 +541,10 @@ def record_episode(
     seed, out = check_seed(seed), check_output(out)
     check_focus(focus_agent, env.scenario.n_vehicles)
     check_policy(policy, env)
-    trace = trace_episode(policy, env, seed)
-    focus = focus_agent or trace.default_focus()
-    blueprint = _write(out, {"": trace}, focus, f"{trace.policy} seed {seed}")
+    with terminate_raises():  # SIGTERM: the caller's cleanup runs (SUMO's folder goes), no .rrd
+        trace = trace_episode(policy, env, seed)
+        focus = focus_agent or trace.default_focus()
+        blueprint = _write(out, {"": trace}, focus, f"{trace.policy} seed {seed}")
     return _summary(out, trace, focus, blueprint)
 
 
@@ -564,14 +566,15 @@ def record_comparison(
     check_fits(learned, cfg)
     check_focus(focus_agent, cfg.n_vehicles)
     traces = {}
-    for pol in (make_policy("idm"), learned):
-        env = MergeEnv(
-            cfg, learned.preset.reward, backend=backend, controller=pol.controller, seed=seed
-        )
-        try:  # one at a time: libsumo runs one simulation per process
-            traces[pol.name] = trace_episode(pol, env, seed)
-        finally:
-            env.close()
-    focus = focus_agent or traces[learned.name].default_focus()
-    blueprint = _write(out, traces, focus, f"idm vs {learned.name} seed {seed}")
+    with terminate_raises():  # SIGTERM: each env is closed (SUMO's folder goes), no .rrd written
+        for pol in (make_policy("idm"), learned):
+            env = MergeEnv(
+                cfg, learned.preset.reward, backend=backend, controller=pol.controller, seed=seed
+            )
+            try:  # one at a time: libsumo runs one simulation per process
+                traces[pol.name] = trace_episode(pol, env, seed)
+            finally:
+                env.close()
+        focus = focus_agent or traces[learned.name].default_focus()
+        blueprint = _write(out, traces, focus, f"idm vs {learned.name} seed {seed}")
     return [_summary(out, tr, focus, blueprint) for tr in traces.values()]
