@@ -93,9 +93,7 @@ def parse_seeds(text: str) -> list[int]:
         check_seed(lo, "--seeds value")
         check_seed(hi, "--seeds value")
         parts.append((lo, hi))
-    count = sum(
-        hi - lo + 1 for lo, hi in parts
-    )  # an upper bound (overlaps counted twice), before building
+    count = sum(hi - lo + 1 for lo, hi in parts)  # before building; overlaps count twice
     if count > MAX_SEEDS:
         raise ValueError(
             f"--seeds = {text!r} is invalid: {count:,} seeds, each a training run; a sweep takes at "
@@ -360,26 +358,25 @@ def sweep(
             )
         return {"runs": states, "train": {}, "evaluation": None, "summary": None}
     started_here = not ray.is_initialized()
-    if started_here:
-        t0 = time.perf_counter()
-        with (
-            keep_handlers()
-        ):  # ray.init makes SIGTERM sys.exit(15): keep the CLI's (exit status 143)
-            if address:
-                _check_address(address)
-                ray.init(address=address, log_to_driver=True)
-            else:
-                ray.init(
-                    num_cpus=num_cpus or os.cpu_count() or 1,
-                    include_dashboard=False,
-                    object_store_memory=128 * 2**20,
-                )  # the tasks pass paths and small dicts, not arrays
-        if progress:
-            report(
-                f"[sweep] Ray {'at ' + address if address else 'started locally'} in "
-                f"{time.perf_counter() - t0:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} CPUs"
-            )
-    try:
+    try:  # from here on an interrupted or failed sweep shuts down the Ray it started
+        if started_here:
+            t0 = time.perf_counter()
+            # ray.init makes SIGTERM sys.exit(15): keep the CLI's handler (exit status 143)
+            with keep_handlers():
+                if address:
+                    _check_address(address)
+                    ray.init(address=address, log_to_driver=True)
+                else:
+                    ray.init(
+                        num_cpus=num_cpus or os.cpu_count() or 1,
+                        include_dashboard=False,
+                        object_store_memory=128 * 2**20,
+                    )  # the tasks pass paths and small dicts, not arrays
+            if progress:
+                report(
+                    f"[sweep] Ray {'at ' + address if address else 'started locally'} in "
+                    f"{time.perf_counter() - t0:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} CPUs"
+                )
         train_remote = ray.remote(num_cpus=1, max_calls=1)(_train_task)
         todo = {
             train_remote.remote(
