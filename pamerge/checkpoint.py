@@ -92,7 +92,10 @@ def _probe(folder: Path, name: str, shown: Path) -> None:
 
 def check_writable_dir(path: Path | str, name: str = "out") -> Path:
     """Make sure files can be written in folder ``path`` (creating it and its parents) before any work
-    is done; ``ValueError`` naming ``name``, the path and the reason otherwise."""
+    is done; ``ValueError`` naming ``name``, the path and the reason otherwise (also for ``""``, which
+    ``Path`` would read as the current folder)."""
+    if not str(path).strip():
+        raise ValueError(f"{name} = {str(path)!r} is invalid: give a folder name")
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{name} = {str(path)!r} is a file; give a folder")
@@ -103,6 +106,8 @@ def check_writable_dir(path: Path | str, name: str = "out") -> Path:
 def check_writable_file(path: Path | str, name: str = "out", suffix: str | None = None) -> Path:
     """Make sure file ``path`` can be written (its folder is created) before any work is done; ``ValueError``
     naming ``name`` otherwise: a directory, an unwritable folder, or a name not ending in ``suffix``."""
+    if not str(path).strip():
+        raise ValueError(f"{name} = {str(path)!r} is invalid: give a file name")
     path = Path(path)
     if suffix is not None and path.suffix != suffix:
         raise ValueError(f"{name} = {str(path)!r} is invalid: the file name must end in {suffix}")
@@ -124,6 +129,8 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     """Load and check a checkpoint; any problem raises :class:`CheckpointError` with a clear message."""
     import torch
 
+    if not isinstance(path, (str, os.PathLike)) or not str(path).strip():
+        raise CheckpointError(f"checkpoint = {path!r:.60} is invalid: give a path to a .pt file")
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(

@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--algo", choices=ALGOS, default="pa-qmix")
     t.add_argument("--backend", choices=BACKENDS, default="sumo")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--out", type=Path, required=True, help="run folder")
+    t.add_argument("--out", type=_path, required=True, help="run folder")
     t.add_argument("--episodes", type=int, default=None, help="override the preset's episode count")
     t.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)"
     )
-    e.add_argument("--out", type=Path, required=True, help="JSON file")
+    e.add_argument("--out", type=_path, required=True, help="JSON file")
     e.add_argument(
         "--causes",
         action="store_true",
@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", choices=sorted(PRESETS), default=None)
     r.add_argument("--backend", choices=BACKENDS, default="sumo")
     r.add_argument(
-        "--out", type=Path, required=True, help="the .rrd file (open it with: rerun F.rrd)"
+        "--out", type=_path, required=True, help="the .rrd file (open it with: rerun F.rrd)"
     )
     r.add_argument(
         "--focus",
@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--backend", choices=BACKENDS, default="sumo")
     w.add_argument(
         "--out",
-        type=Path,
+        type=_path,
         required=True,
         help="sweep folder: <algo>/seed<k>/ runs, evaluation, summary",
     )
@@ -208,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser(
         "demo", parents=[debug], help="train PA-QMIX and VQMIX, evaluate against IDM, write figures"
     )
-    d.add_argument("--out", type=Path, default=Path("runs/demo"))
+    d.add_argument("--out", type=_path, default=Path("runs/demo"))
     d.add_argument("--preset", choices=sorted(PRESETS), default="small")
     d.add_argument(
         "--episodes", type=int, default=None, help="training episodes (default: the preset's)"
@@ -220,6 +220,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("which", choices=sorted(BENCHMARKS), nargs="?", default="env")
     b.add_argument("args", nargs=argparse.REMAINDER)
     return p
+
+
+def _path(text: str) -> Path:
+    """An ``--out`` path; an empty one (which ``Path`` reads as the current folder) is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid: give a file or folder name")
+    return Path(text)
 
 
 def _add_set(parser: argparse.ArgumentParser, help: str) -> None:
@@ -253,19 +260,13 @@ def _train(a: argparse.Namespace) -> None:
 
 
 def _evaluate(a: argparse.Namespace) -> None:
-    from pamerge.checkpoint import check_writable_file, load_checkpoint
-    from pamerge.config import Preset
-    from pamerge.evaluate import PolicySpec, evaluate, write_json
+    from pamerge.checkpoint import check_writable_file
+    from pamerge.evaluate import PolicySpec, checkpoint_specs, evaluate, write_json
     from pamerge.plots import summary_table
 
     check_writable_file(a.out, "--out")  # before any episode runs
-    specs = []
-    preset = get_preset(a.preset) if a.preset else None
-    for arg in a.checkpoint:
-        label, _, ck = arg.rpartition("=") if "=" in arg else ("", "", arg)
-        data = load_checkpoint(ck)
-        specs.append(PolicySpec(data["algo"], ck, label or None))
-        preset = preset or Preset.from_dict(data["preset"])
+    specs, first = checkpoint_specs(a.checkpoint, out=a.out)
+    preset = get_preset(a.preset) if a.preset else first
     for name in a.policy:
         if name in ALGOS:
             raise ValueError(

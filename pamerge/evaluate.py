@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import pickle
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -54,8 +55,15 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from pamerge.checkpoint import atomic_write
-from pamerge.config import ACCELERATIONS, COLLISION_CRITERIA, Preset, ScenarioConfig
+from pamerge.checkpoint import CheckpointError, atomic_write, load_checkpoint
+from pamerge.config import (
+    ACCELERATIONS,
+    COLLISION_CRITERIA,
+    PRESETS,
+    Preset,
+    ScenarioConfig,
+    get_preset,
+)
 from pamerge.env import MergeEnv
 from pamerge.interrupt import signals_held, terminate_raises, worker_init
 from pamerge.policies import Policy, make_env, make_policy
@@ -66,6 +74,8 @@ from pamerge.stats import confidence_interval, paired_difference  # re-exported:
 
 __all__ = [
     "PolicySpec",
+    "parse_checkpoint_arg",
+    "checkpoint_specs",
     "EVAL_SEED_BASE",
     "HELD_OUT",
     "check_episodes",
@@ -123,6 +133,65 @@ class PolicySpec:
         return make_policy(self.name, self.checkpoint, seed, n_actions, scenario)
 
 
+def parse_checkpoint_arg(arg: str) -> tuple[str | None, str]:
+    """``--checkpoint [LABEL=]PATH`` as ``(label or None, path)``.
+
+    A path that exists is taken whole, ``=`` and all; otherwise the label ends at the first ``=`` (a
+    label holds none, a path may: ``seeds=runs/lr=1e-3/policy.pt``). Neither existing is a
+    :class:`~pamerge.checkpoint.CheckpointError` naming both readings.
+    """
+    if "=" not in arg or Path(arg).exists():
+        return None, arg
+    label, _, path = arg.partition("=")
+    if not label.strip() or not path:
+        raise ValueError(
+            f"--checkpoint = {arg!r} is invalid: give PATH or LABEL=PATH (a non-empty label)"
+        )
+    if not Path(path).exists():
+        raise CheckpointError(
+            f"--checkpoint = {arg!r}: no such file, neither {arg} nor {path} (with label {label!r})"
+        )
+    return label, path
+
+
+def checkpoint_specs(
+    args: Sequence[str], out: Path | str | None = None
+) -> tuple[list[PolicySpec], Preset | None]:
+    """The specs of ``pamerge evaluate --checkpoint ARG ...`` (:func:`parse_checkpoint_arg`) and the
+    preset of the first checkpoint (None for no ``args``); every checkpoint is loaded and checked.
+
+    Refused with one line: ``out`` (the result file) being one of the checkpoints, which it would
+    overwrite, and one label pooling checkpoints of different presets (their episodes would be
+    averaged as if they were training seeds of one configuration).
+    """
+    specs: list[PolicySpec] = []
+    presets: dict[str, list[tuple[str, dict]]] = {}  # label -> [(path, preset dict)]
+    first: Preset | None = None
+    for arg in args:
+        label, path = parse_checkpoint_arg(arg)
+        if out is not None and Path(out).exists() and os.path.samefile(out, path):
+            raise ValueError(
+                f"--out = {str(out)!r} is the checkpoint {path} given to evaluate: writing the "
+                f"result would overwrite it; give another file, e.g. evaluation.json"
+            )
+        data = load_checkpoint(path)
+        spec = PolicySpec(data["algo"], path, label)
+        specs.append(spec)
+        preset = Preset.from_dict(data["preset"])
+        first = first or preset
+        presets.setdefault(spec.key, []).append((path, preset.to_dict()))
+    for key, found in presets.items():
+        other = next((f for f in found if f[1] != found[0][1]), None)
+        if other is not None:
+            (p0, d0), (p1, d1) = found[0], other
+            raise ValueError(
+                f"--checkpoint: label {key!r} would pool checkpoints of different presets "
+                f"({d0['name']!r}: {p0}; {d1['name']!r}: {p1}); give each its own label "
+                f"(LABEL=PATH) or evaluate them separately"
+            )
+    return specs, first
+
+
 class _FirstCollisions:
     """A snapshot hook: the collisions of the first step with one, under each criterion (None: none yet)."""
 
@@ -177,6 +246,18 @@ def check_episodes(episodes: object, name: str = "episodes", minimum: int = 1) -
             f"(held-out scenarios)"
         )
     return episodes
+
+
+def _check_preset(preset: object) -> Preset:
+    """``preset`` as a :class:`~pamerge.config.Preset`: a Preset or a preset name."""
+    if isinstance(preset, str):
+        return get_preset(preset)
+    if not isinstance(preset, Preset):
+        raise ValueError(
+            f"preset = {preset!r:.60} is invalid: give a Preset or a preset name, one of "
+            f"{sorted(PRESETS)}"
+        )
+    return preset
 
 
 def _check_workers(workers: object) -> int:
@@ -458,6 +539,13 @@ def evaluate(
     """
     check_episodes(episodes)
     _check_workers(workers)
+    preset = _check_preset(preset)
+    for i, spec in enumerate(specs):
+        if not isinstance(spec, PolicySpec):
+            raise ValueError(
+                f"specs[{i}] = {spec!r:.60} is invalid: give PolicySpec objects, e.g. "
+                f"PolicySpec('idm') or PolicySpec('pa-qmix', 'runs/x/policy.pt')"
+            )
     if isinstance(criteria, str):
         criteria = (criteria,)
     for c in criteria:

@@ -28,8 +28,9 @@ from tqdm.auto import tqdm
 from pamerge.algorithms import get_algorithm
 from pamerge.analysis import EpisodeAttention, neighbour_masks
 from pamerge.checkpoint import check_writable_dir, save_checkpoint
-from pamerge.config import Preset
+from pamerge.config import PRESETS, Preset, get_preset
 from pamerge.env import MergeEnv
+from pamerge.env_checks import short
 from pamerge.parallel import train_parallel
 from pamerge.qmix import (
     EpsilonGreedyActor,
@@ -72,7 +73,7 @@ CSV_COLUMNS = METRICS_COLUMNS
 
 
 def train(
-    preset: Preset,
+    preset: Preset | str,
     algo: str,
     seed: int,
     out: Path | str,
@@ -83,7 +84,8 @@ def train(
     progress: bool = True,
     parallel: bool = False,
 ) -> Path:
-    """Train and return the run folder. ``episodes`` overrides ``preset.train.episodes`` (total, not extra).
+    """Train and return the run folder. ``preset``: a :class:`~pamerge.config.Preset` or a preset name;
+    ``episodes`` (an integer) overrides ``preset.train.episodes`` (total, not extra).
 
     ``resume=True`` continues the run in ``out`` from its last checkpoint: the continuation is the one an
     uninterrupted run would have produced. It is refused, before anything runs, unless the folder's run
@@ -93,12 +95,13 @@ def train(
     schedule of :mod:`pamerge.parallel` (another run than the sequential one of the same seed, as
     reproducible).
     """
+    preset = _check_preset(preset)
     get_algorithm(algo)
     run = RunConfig(preset, algo, check_seed(seed), backend, PARALLEL if parallel else SEQUENTIAL)
-    out = Path(out)
-    total = episodes if episodes is not None else preset.train.episodes
-    if total < 1:
-        raise ValueError(f"episodes = {total} is invalid: must be >= 1")
+    total = _check_episodes(episodes if episodes is not None else preset.train.episodes)
+    out = _check_out(out)
+    if parallel:
+        _check_parallel(preset)
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not later
         check_writable_dir(out)
     if not resume and (out / CHECKPOINT).exists():
@@ -112,6 +115,45 @@ def train(
     loop = train_parallel if parallel else _train_sequential
     loop(run, out, total, resumed=resumed, progress=progress)
     return out
+
+
+def _check_preset(preset: object) -> Preset:
+    """``preset`` as a :class:`~pamerge.config.Preset`: a Preset, or the name of one (as ``make_env``)."""
+    if isinstance(preset, str):
+        return get_preset(preset)
+    if not isinstance(preset, Preset):
+        raise ValueError(
+            f"preset = {short(preset)} is invalid: give a Preset or a preset name, one of "
+            f"{sorted(PRESETS)}"
+        )
+    return preset
+
+
+def _check_episodes(total: object) -> int:
+    """The run's total episode count: an int >= 1 (not a float, and not a bool, which is an int)."""
+    if isinstance(total, bool) or not isinstance(total, (int, np.integer)) or total < 1:
+        raise ValueError(
+            f"episodes = {short(total)} is invalid: must be an integer >= 1 (the total)"
+        )
+    return int(total)
+
+
+def _check_out(out: object) -> Path:
+    """The run folder as a Path; an empty name (which would mean the current folder) is refused."""
+    if not isinstance(out, (str, Path)) or not str(out).strip():
+        raise ValueError(f"out = {short(out)} is invalid: give a run folder, e.g. runs/x")
+    return Path(out)
+
+
+def _check_parallel(preset: Preset) -> None:
+    """The two-process schedule hands the learner one whole episode at a time: its replay must hold one
+    (the sequential loop's ring takes any ``buffer_size``, overwriting within an episode)."""
+    sc, tc = preset.scenario, preset.train
+    if tc.buffer_size < sc.max_steps + 2:
+        raise ValueError(
+            f"train.buffer_size = {tc.buffer_size} is invalid with parallel (--parallel): the replay "
+            f"must hold one whole episode, >= scenario.max_steps + 2 = {sc.max_steps + 2} records"
+        )
 
 
 def _train_sequential(

@@ -322,3 +322,52 @@ def test_resume_with_a_truncated_replay_file_is_one_line(
         capsys,
     )
     assert f"replay file {replay} is truncated or corrupted" in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--preset", "tiny", "--out", ""],
+        ["evaluate", "--policy", "idm", "--out", " "],
+        ["sweep", "--out", ""],
+        ["demo", "--out", ""],
+    ],
+    ids=["train", "evaluate", "sweep", "demo"],
+)
+def test_an_empty_out_is_refused_not_read_as_the_current_folder(
+    argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --out: " in err and "is invalid: give a file or folder name" in err, err
+    assert list(tmp_path.iterdir()) == []  # nothing written where it ran
+
+
+def test_evaluate_does_not_overwrite_its_input_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture, no_simulation: None
+) -> None:
+    ck = tmp_path / "run" / "policy.pt"
+    ck.parent.mkdir()
+    shutil.copy(policy_path("pa-qmix"), ck)
+    before = ck.read_bytes()
+    err = _one_line_error(
+        ["evaluate", "--checkpoint", str(ck), "--episodes", "1", "--out", str(ck)], capsys
+    )
+    assert "would overwrite it; give another file" in err
+    assert ck.read_bytes() == before
+
+
+def test_evaluate_reads_a_checkpoint_path_with_an_equals_sign(
+    tmp_path: Path, capsys: pytest.CaptureFixture, no_simulation: None
+) -> None:
+    """No simulation here: the path must be read whole before evaluation would start, so the
+    refusal that stops it is the (deliberately) bad --criteria of a non-SUMO backend."""
+    ck = tmp_path / "lr=1e-3" / "policy.pt"
+    ck.parent.mkdir()
+    shutil.copy(policy_path("pa-qmix"), ck)
+    argv = ["evaluate", "--checkpoint", str(ck), "--backend", "highway", "--criteria", "mingap"]
+    err = _one_line_error([*argv, "--out", str(tmp_path / "r.json")], capsys)
+    assert "need backend 'sumo'" in err  # got past the checkpoint: it was found

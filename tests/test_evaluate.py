@@ -5,15 +5,18 @@ import math
 
 import pytest
 
+from pamerge.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pamerge.cli import main
 from pamerge.config import PRESETS, Preset, ScenarioConfig
 from pamerge.evaluate import (
     EVAL_SEED_BASE,
     PolicySpec,
     build_result,
+    checkpoint_specs,
     eval_seeds,
     evaluate,
     merge_results,
+    parse_checkpoint_arg,
     run_policies,
     summarise,
 )
@@ -264,3 +267,60 @@ def test_validation_seeds_never_overlap_training_or_evaluation_seeds():
         ValueError, match="episodes"
     ):  # the largest evaluation would reach the validation range
         eval_seeds(VALIDATION_SEED_BASE - EVAL_SEED_BASE + 1)
+
+
+def test_a_checkpoint_path_holding_an_equals_sign_is_read_whole(policy_file, tmp_path):
+    odd = tmp_path / "lr=1e-3" / "policy.pt"
+    odd.parent.mkdir()
+    odd.write_bytes(policy_file.read_bytes())
+    assert parse_checkpoint_arg(str(odd)) == (None, str(odd))  # an existing path wins
+    assert parse_checkpoint_arg(f"seeds={odd}") == (
+        "seeds",
+        str(odd),
+    )  # the label ends at the first =
+    assert parse_checkpoint_arg(str(policy_file)) == (None, str(policy_file))
+    with pytest.raises(CheckpointError) as info:
+        parse_checkpoint_arg(f"{tmp_path}/a=b/policy.pt")
+    assert f"neither {tmp_path}/a=b/policy.pt nor b/policy.pt (with label '{tmp_path}/a')" in str(
+        info.value
+    )
+    with pytest.raises(ValueError, match="give PATH or LABEL=PATH"):
+        parse_checkpoint_arg(f"={odd}")
+    specs, preset = checkpoint_specs([str(odd), f"seeds={odd}"])
+    assert [s.key for s in specs] == ["pa-qmix", "seeds"] and preset == QUICK
+
+
+def test_the_result_file_may_not_be_an_input_checkpoint(policy_file, tmp_path):
+    with pytest.raises(ValueError) as info:
+        checkpoint_specs([str(policy_file)], out=policy_file)
+    assert "would overwrite it; give another file" in str(info.value)
+    # the same file under another name too
+    with pytest.raises(ValueError, match="would overwrite it"):
+        checkpoint_specs([str(policy_file)], out=policy_file.parent / ".." / "run" / "policy.pt")
+    assert checkpoint_specs([str(policy_file)], out=tmp_path / "res.json")[0]
+
+
+def test_one_label_does_not_pool_checkpoints_of_different_presets(policy_file, tmp_path):
+    data = load_checkpoint(policy_file)
+    other = tmp_path / "tiny.pt"
+    payload = {k: v for k, v in data.items() if k not in ("format", "version")}
+    save_checkpoint(other, {**payload, "preset": PRESETS["tiny"].to_dict()})
+    with pytest.raises(ValueError) as info:
+        checkpoint_specs([str(policy_file), str(other)])
+    assert (
+        f"label 'pa-qmix' would pool checkpoints of different presets ('quick': {policy_file}; "
+        f"'tiny': {other}); give each its own label (LABEL=PATH)" in str(info.value)
+    )
+    specs, _ = checkpoint_specs([str(policy_file), f"tiny={other}"])
+    assert [s.key for s in specs] == ["pa-qmix", "tiny"]
+
+
+def test_evaluate_takes_a_preset_name_and_refuses_what_is_not_a_spec():
+    with pytest.raises(ValueError, match=r"specs\[0\] = 'idm' is invalid: give PolicySpec objects"):
+        evaluate(["idm"], "tiny", 1)
+    with pytest.raises(ValueError, match=r"preset = 3 is invalid: give a Preset or a preset name"):
+        evaluate([PolicySpec("idm")], 3, 1)
+    with pytest.raises(ValueError, match="unknown preset 'tinyy'"):
+        evaluate([PolicySpec("idm")], "tinyy", 1)
+    res = evaluate([PolicySpec("idm")], "tiny", 1, progress=False)
+    assert res["summary"]["idm"]["reward"]["n"] == 1

@@ -191,3 +191,43 @@ def test_bad_arguments_are_clear(tmp_path):
         train(FAST, "dqn", 0, tmp_path / "x")
     with pytest.raises(ValueError, match="seed"):
         train(FAST, "pa-qmix", -1, tmp_path / "x")
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """Arguments must be refused before any work: starting a simulation fails the test."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a simulation started before the bad argument was reported")
+
+    from pamerge.sumo import SumoSimulator
+
+    monkeypatch.setattr(SumoSimulator, "start", refuse)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"episodes": 2.5}, "episodes = 2.5 is invalid: must be an integer >= 1 (the total)"),
+        ({"episodes": True}, "episodes = True is invalid: must be an integer >= 1"),  # an int
+        ({"episodes": 0}, "episodes = 0 is invalid"),
+        ({"episodes": "3"}, "episodes = '3' is invalid"),
+        ({"out": ""}, "out = '' is invalid: give a run folder"),
+        ({"out": None}, "out = None is invalid: give a run folder"),
+        ({"preset": 3}, "preset = 3 is invalid: give a Preset or a preset name, one of ["),
+        ({"preset": "tinyy"}, "unknown preset 'tinyy'"),
+        ({"preset": "tiny", "episodes": 2.5}, "episodes = 2.5 is invalid"),  # a name is a preset
+        (
+            {"preset": replace(FAST, train=replace(FAST.train, buffer_size=40)), "parallel": True},
+            "train.buffer_size = 40 is invalid with parallel (--parallel): the replay must hold one "
+            "whole episode, >= scenario.max_steps + 2 = 82 records",
+        ),
+    ],
+)
+def test_train_arguments_are_refused_before_any_work(tmp_path, no_simulation, kwargs, message):
+    args = {"preset": FAST, "out": tmp_path / "run", "progress": False, **kwargs}
+    preset, out = args.pop("preset"), args.pop("out")
+    with pytest.raises(ValueError) as info:
+        train(preset, "pa-qmix", 0, out, **args)
+    assert message in str(info.value) and "\n" not in str(info.value)
+    assert not (tmp_path / "run").exists()
