@@ -105,7 +105,7 @@ def test_a_collision_terminates_without_bootstrap(env):
 
 
 def test_the_time_limit_truncates(env):
-    cfg = ScenarioConfig(n_vehicles=4, depart_max=10.0, max_steps=60)
+    cfg = ScenarioConfig(n_vehicles=4, depart_max=6.0, max_steps=60)
     short = MergeEnv(cfg, seed=0)
     try:
         steps = list(rollout(short, _Fixed(KEEP), 0, options={"vehicles": _vehicles(cfg)}))
