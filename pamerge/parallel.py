@@ -274,8 +274,10 @@ def train_parallel(
             pending=_to_checkpoint(pending),
             sampling_rng=sampling,
         )
-        write_checkpoint(out, payload)
+        # metrics.csv first: a crash in between leaves rows beyond the checkpoint (resume drops them),
+        # never a checkpoint beyond its rows (resume refuses a history with a gap)
         write_metrics(out, rows)
+        write_checkpoint(out, payload)
 
     k, inflight = start, None
     try:

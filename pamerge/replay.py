@@ -182,6 +182,15 @@ class ReplayBuffer:
         )
 
     # -- size and persistence ----------------------------------------------------------------------
+    @staticmethod
+    def record_bytes(n_agents: int, n_actions: int = len(ACCELERATIONS)) -> int:
+        """Bytes one record takes in a buffer of ``n_agents`` slots (the arrays of ``__init__``), so
+        that a capacity can be checked against memory before anything is allocated."""
+        slot, act = index_dtype(n_agents).itemsize, index_dtype(n_actions).itemsize
+        # kin float32 (N, 4), nbr (N, 2), alive (N,), actions (N,); reward, done, time, episode,
+        # _has_next per record
+        return n_agents * (4 * N_FEATURES + 2 * slot + 1 + act) + 4 + 1 + 4 + 4 + 1
+
     def bytes_per_transition(self) -> float:
         """Bytes of storage per record (= per transition)."""
         arrays = [getattr(self, k) for k in self.FIELDS] + [self._has_next]

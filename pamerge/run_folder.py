@@ -526,18 +526,115 @@ def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
             f"episodes = {total} is invalid: the run in {folder} has already done {ck['episode']} "
             f"episodes; --episodes is the total, so give at least {ck['episode']}"
         )
+    recorded = _resume_config(folder, run)
     replay_file = folder / ck["replay_file"]
     if not replay_file.is_file():
         raise CheckpointError(
             f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot resume"
         )
+    _check_replay_header(replay_file, run)
     # A two-process checkpoint may hold an acted episode whose updates (and row) are not done yet.
     pending = ck.get("pending")
     done = int(ck["episode"]) - (1 if pending else 0)  # episodes whose row and updates are complete
-    rows = [r for r in read_csv(folder / METRICS) if int(r["episode"]) < done]
-    checks = [r for r in read_csv(folder / VALIDATION) if int(r["episode"]) <= done]
+    rows = _resume_rows(folder / METRICS, done, "<", ("episode", "wall_time"))
+    if [int(r["episode"]) for r in rows] != list(range(done)):
+        have = f"{len(rows)} rows" if (folder / METRICS).exists() else "no file"
+        raise CheckpointError(
+            f"{folder / METRICS} does not hold episodes 0..{done - 1} ({have}), which "
+            f"{folder / CHECKPOINT} has done; the run cannot resume without their history (restore "
+            f"the file, or train into a new --out)"
+        )
+    checks = _resume_rows(folder / VALIDATION, done, "<=", ("episode",))
+    best = ck.get("best")
+    if isinstance(best, dict) and not any(int(r["episode"]) == best.get("episode") for r in checks):
+        raise CheckpointError(
+            f"{folder / VALIDATION} lacks the validation check after episode {best.get('episode')} "
+            f"that {folder / CHECKPOINT} kept as the best; the run cannot resume without it "
+            f"(restore the file, or train into a new --out)"
+        )
     if pending:
         elapsed = float(pending["row"]["wall_time"])
     else:
         elapsed = float(rows[-1]["wall_time"]) if rows else 0.0
+    if recorded is None:  # checked equal to the checkpoint's configuration above: rebuilt from it
+        write_config(folder, run)
     return Resumed(ck, replay_file, rows, checks, elapsed)
+
+
+def _resume_config(folder: Path, run: RunConfig) -> dict[str, Any] | None:
+    """``config.json`` of a run being resumed (None if absent: then rewritten from the checkpoint),
+    refused unless readable and the configuration the checkpoint was checked to be."""
+    try:
+        recorded = read_config(folder)
+    except ValueError as err:
+        raise CheckpointError(
+            f"{err}; the run cannot resume from an unreadable configuration (delete the file to have "
+            f"--resume rewrite it from checkpoint.pt)"
+        ) from None
+    if recorded is not None and run.differences(recorded):
+        shown = ", ".join(
+            f"{d.key}: {d.recorded!r} there, {d.now!r} in checkpoint.pt"
+            for d in run.differences(recorded)[:3]
+        )
+        raise CheckpointError(
+            f"{folder / CONFIG} does not match {folder / CHECKPOINT} ({shown}): the folder mixes two "
+            f"runs (two trainings into one --out?); the run cannot resume"
+        )
+    return recorded
+
+
+def _resume_rows(path: Path, done: int, before: str, needed: Sequence[str]) -> list[dict[str, Any]]:
+    """The rows of ``path`` (a run's CSV) with ``episode`` ``<`` or ``<=`` ``done``; a damaged file (no
+    header, a row cut short, a value that is no number) is a :class:`CheckpointError` naming it."""
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in needed if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"no column {missing[0]!r}")
+            rows = []
+            for n, r in enumerate(reader, start=2):  # line 1 is the header
+                if None in r.values() or None in r:
+                    raise ValueError(
+                        f"line {n} has {'too few' if None in r.values() else 'too many'} fields"
+                    )
+                try:
+                    for c in needed:
+                        float(r[c])
+                    episode = int(r["episode"])
+                except ValueError:
+                    raise ValueError(f"line {n} is no number where one belongs") from None
+                if episode < done or (before == "<=" and episode == done):
+                    rows.append(dict(r))
+    except FileNotFoundError:
+        return []
+    except (OSError, UnicodeDecodeError, csv.Error, ValueError) as err:
+        raise CheckpointError(
+            f"{path} is damaged ({err}); the run cannot resume from it (restore the file, or train "
+            f"into a new --out)"
+        ) from None
+    return rows
+
+
+def _check_replay_header(path: Path, run: RunConfig) -> None:
+    """The replay file's shape fields (read alone: nothing is allocated) must be the run's: a file
+    claiming another capacity or fleet is refused before its buffer would be allocated."""
+    sc, tc = run.preset.scenario, run.preset.train
+    want = {"capacity": tc.buffer_size, "n": sc.n_vehicles, "window": sc.window}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            found = {k: int(z[k]) for k in want}
+            size = int(z["size"])
+    except Exception as err:  # any unreadable header: the loader says the same, at more cost
+        raise CheckpointError(
+            f"replay file {path} is truncated or corrupted ({type(err).__name__}); "
+            f"the run cannot resume from it"
+        ) from None
+    bad = next((k for k in want if found[k] != want[k]), None)
+    if bad is not None or not 0 <= size <= found["capacity"]:
+        what = f"{bad} = {found[bad]:,}" if bad else f"size = {size:,}"
+        need = f"the run's {want[bad]:,}" if bad else f"[0, capacity = {found['capacity']:,}]"
+        raise CheckpointError(
+            f"replay file {path} claims {what}, not {need}; it does not belong to this run and is "
+            f"not loaded"
+        )

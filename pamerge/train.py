@@ -18,6 +18,7 @@ it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_see
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -100,6 +101,7 @@ def train(
     run = RunConfig(preset, algo, check_seed(seed), backend, PARALLEL if parallel else SEQUENTIAL)
     total = _check_episodes(episodes if episodes is not None else preset.train.episodes)
     out = _check_out(out)
+    _check_replay_fits(preset)
     if parallel:
         _check_parallel(preset)
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not later
@@ -143,6 +145,20 @@ def _check_out(out: object) -> Path:
     if not isinstance(out, (str, Path)) or not str(out).strip():
         raise ValueError(f"out = {short(out)} is invalid: give a run folder, e.g. runs/x")
     return Path(out)
+
+
+def _check_replay_fits(preset: Preset) -> None:
+    """The replay memory (``train.buffer_size`` records) must fit this machine's memory: refused here,
+    naming the size, rather than a ``MemoryError`` at allocation (or an out-of-memory kill when an
+    over-committed buffer fills, hours into the run)."""
+    sc, tc = preset.scenario, preset.train
+    need = tc.buffer_size * ReplayBuffer.record_bytes(sc.n_vehicles, sc.n_actions)
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have:
+        raise ValueError(
+            f"train.buffer_size = {tc.buffer_size:,} is invalid: its replay memory would take "
+            f"{need / 2**30:,.1f} GiB, more than this machine's {have / 2**30:,.1f} GiB"
+        )
 
 
 def _check_parallel(preset: Preset) -> None:
@@ -193,8 +209,10 @@ def _train_sequential(
             best=validator.best,
             rng=rng,
         )
-        write_checkpoint(out, payload)
+        # metrics.csv first: a crash in between leaves rows beyond the checkpoint (resume drops them),
+        # never a checkpoint beyond its rows (resume refuses a history with a gap)
         write_metrics(out, rows)
+        write_checkpoint(out, payload)
 
     # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
     # thread count makes a seed give the same numbers on every machine (reductions depend on it).

@@ -371,3 +371,127 @@ def test_evaluate_reads_a_checkpoint_path_with_an_equals_sign(
     argv = ["evaluate", "--checkpoint", str(ck), "--backend", "highway", "--criteria", "mingap"]
     err = _one_line_error([*argv, "--out", str(tmp_path / "r.json")], capsys)
     assert "need backend 'sumo'" in err  # got past the checkpoint: it was found
+
+
+def _resume(folder: Path, *extra: str) -> list[str]:
+    return [
+        "train",
+        "--preset",
+        "tiny",
+        "--episodes",
+        "3",
+        "--seed",
+        "1",
+        "--out",
+        str(folder),
+        "--resume",
+        "--no-progress",
+        *extra,
+    ]
+
+
+def _huge_replay(folder: Path) -> None:
+    """The replay file claiming a capacity of 10**13 records (hundreds of TiB were it allocated)."""
+    import numpy as np
+
+    (replay,) = folder.glob("replay-e*.npz")
+    with np.load(replay) as z:
+        arrays = {k: z[k] for k in z.files}
+    with open(replay, "wb") as fh:
+        np.savez(fh, **{**arrays, "capacity": np.array(10**13)})
+
+
+def _other_seed_config(folder: Path) -> None:
+    import json
+
+    record = json.loads((folder / "config.json").read_text())
+    (folder / "config.json").write_text(json.dumps({**record, "seed": 0}))
+
+
+DAMAGED_RUN_FILES = [
+    # (id, what is done to a copy of the finished 2-episode run, text the one-line error must contain)
+    (
+        "metrics.csv deleted",
+        lambda f: (f / "metrics.csv").unlink(),
+        "metrics.csv does not hold episodes 0..1 (no file), which",
+    ),
+    (
+        "metrics.csv cut mid-row",
+        lambda f: (f / "metrics.csv").write_text((f / "metrics.csv").read_text()[:-40]),
+        "metrics.csv is damaged (line 3 has too few fields)",
+    ),
+    (
+        "metrics.csv garbage",
+        lambda f: (f / "metrics.csv").write_bytes(b"\x00\xff garbage\n\x13\x37"),
+        "metrics.csv is damaged (",
+    ),
+    (
+        "metrics.csv a row short",
+        lambda f: (f / "metrics.csv").write_text(
+            "\n".join(
+                line
+                for i, line in enumerate((f / "metrics.csv").read_text().splitlines())
+                if i != 1
+            )
+        ),
+        "metrics.csv does not hold episodes 0..1 (1 rows)",
+    ),
+    (
+        "validation.csv garbage",
+        lambda f: (f / "validation.csv").write_text("a,b\n1,2\n"),
+        "validation.csv is damaged (no column 'episode')",
+    ),
+    (
+        "validation.csv deleted",
+        lambda f: (f / "validation.csv").unlink(),
+        "validation.csv lacks the validation check after episode 2 that",
+    ),
+    (
+        "config.json garbage",
+        lambda f: (f / "config.json").write_text("{not json"),
+        "config.json cannot be read (",
+    ),
+    (
+        "config.json of another run",
+        _other_seed_config,
+        "config.json does not match",
+    ),
+    (
+        "replay capacity 1e13",
+        _huge_replay,
+        "claims capacity = 10,000,000,000,000, not the run's",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    "damage, match",
+    [c[1:] for c in DAMAGED_RUN_FILES],
+    ids=[c[0] for c in DAMAGED_RUN_FILES],
+)
+def test_resume_refuses_damaged_run_files_in_one_line(
+    run: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    no_simulation: None,
+    damage: Callable[[Path], None],
+    match: str,
+) -> None:
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    damage(copy)
+    before = {p.name: p.read_bytes() for p in copy.iterdir()}
+    err = _one_line_error(_resume(copy), capsys)
+    assert match in err
+    assert {p.name: p.read_bytes() for p in copy.iterdir()} == before  # nothing touched
+
+
+def test_resume_rewrites_a_deleted_config_from_the_checkpoint(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    (copy / "config.json").unlink()
+    assert main(_resume(copy)) == 0, capsys.readouterr().err
+    assert (copy / "config.json").read_text() == (run / "config.json").read_text()
+    assert len((copy / "metrics.csv").read_text().splitlines()) == 1 + 3

@@ -161,3 +161,9 @@ def test_extend_with_an_episodes_records_is_adding_them_one_by_one():
         assert np.array_equal(getattr(one, name), getattr(blocks, name)), name
     idx = np.arange(one.size)
     assert np.array_equal(one.observations(idx), blocks.observations(idx))
+
+
+@pytest.mark.parametrize("n_agents, n_actions", [(3, 9), (16, 9), (200, 9), (4, 300)])
+def test_record_bytes_is_what_a_buffer_allocates(n_agents, n_actions):
+    buf = ReplayBuffer(10, n_agents, 4, n_actions)
+    assert ReplayBuffer.record_bytes(n_agents, n_actions) == buf.bytes_per_transition()

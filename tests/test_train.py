@@ -218,6 +218,11 @@ def no_simulation(monkeypatch):
         ({"preset": "tinyy"}, "unknown preset 'tinyy'"),
         ({"preset": "tiny", "episodes": 2.5}, "episodes = 2.5 is invalid"),  # a name is a preset
         (
+            {"preset": replace(FAST, train=replace(FAST.train, buffer_size=10**13))},
+            "train.buffer_size = 10,000,000,000,000 is invalid: its replay memory would take "
+            "689,178.7 GiB, more than this machine's",
+        ),
+        (
             {"preset": replace(FAST, train=replace(FAST.train, buffer_size=40)), "parallel": True},
             "train.buffer_size = 40 is invalid with parallel (--parallel): the replay must hold one "
             "whole episode, >= scenario.max_steps + 2 = 82 records",
