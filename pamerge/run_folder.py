@@ -13,6 +13,7 @@ file                        what
 ``replay-e<k>.npz``         ... and the replay memory it names, both written atomically
 ``best.pt``                 the policy of the best validation check so far (:func:`policy_payload`)
 ``policy.pt``               the final policy, written at the end
+``.lock``                   the pid, host and start of the training writing the folder, while it runs
 ==========================  ==========================================================================
 
 Policies (``best.pt``, ``policy.pt``) hold weights only, for evaluation and recording; the file format
@@ -27,7 +28,11 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Mapping, Sequence
+import os
+import socket
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -50,6 +55,9 @@ __all__ = [
     "CHECKPOINT",
     "BEST",
     "POLICY",
+    "LOCK",
+    "FolderInUse",
+    "locked",
     "SEQUENTIAL",
     "PARALLEL",
     "SCHEDULES",
@@ -81,6 +89,8 @@ __all__ = [
 
 CONFIG, METRICS, VALIDATION = "config.json", "metrics.csv", "validation.csv"
 CHECKPOINT, BEST, POLICY = "checkpoint.pt", "best.pt", "policy.pt"
+LOCK = ".lock"
+"""Held while a training writes the folder (:func:`locked`)."""
 
 SEQUENTIAL, PARALLEL = "sequential", "parallel"
 SCHEDULES = (SEQUENTIAL, PARALLEL)
@@ -468,6 +478,133 @@ def write_checkpoint(folder: Path | str, payload: dict[str, Any]) -> None:
     for old in folder.glob("replay-e*.npz"):
         if old.name != payload["replay_file"]:
             old.unlink()
+
+
+# -- the lock --------------------------------------------------------------------------------------
+class FolderInUse(RuntimeError):
+    """Another live process holds the run folder's lock (:func:`locked`)."""
+
+
+_HELD: set[Path] = set()  # the locks this process holds (a stale lock may carry a reused pid: ours)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def _read_lock(path: Path) -> tuple[int, str, str] | None:
+    """``(pid, host, since)`` of a lock file, None if it vanished; ``ValueError`` if it is not one."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return None
+    pid, host, since = (text.split("\n", 2) + ["", ""])[:3]
+    if not pid.isdigit() or not host:
+        raise ValueError(f"{path} is not a pamerge lock ({text[:40]!r})")
+    return int(pid), host, since.strip()
+
+
+def _try_lock(path: Path, record: str) -> bool:
+    """Create the lock file exclusively with ``record`` in it (a hard link of a complete temporary
+    file: ``O_EXCL`` semantics, and no reader ever sees a half-written pid); False if it exists."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(record)
+    try:
+        os.link(tmp, path)
+        return True
+    except FileExistsError:
+        return False
+    except OSError:  # a file system without hard links: O_EXCL, then the record
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "w") as fh:
+            fh.write(record)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def locked(folder: Path | str) -> Iterator[Path]:
+    """Hold ``folder/.lock`` (:data:`LOCK`: the holder's pid, host and start time) while the block runs,
+    so that two trainings never write one run folder; removed on the way out, whatever the exit.
+
+    A lock held by a live process raises :class:`FolderInUse` naming it. A lock left by a process
+    that is gone (killed with SIGKILL, a crash) is taken over when it was written on this host; one
+    from another host (a shared file system) cannot be checked and is refused, saying so.
+    """
+    folder = Path(folder)
+    path = folder / LOCK
+    record = f"{os.getpid()}\n{socket.gethostname()}\n{time.strftime('%Y-%m-%d %H:%M:%S')}\n"
+    for _ in range(10):  # each round: create it, or find why not (a stale lock taken over: again)
+        if _try_lock(path, record):
+            break
+        try:
+            holder = _read_lock(path)
+        except (ValueError, OSError) as err:
+            raise FolderInUse(
+                f"{folder} has a lock file that cannot be read ({err}); if no training runs there, "
+                f"delete {path}"
+            ) from None
+        if holder is None:  # released meanwhile
+            continue
+        pid, host, since = holder
+        mine = pid == os.getpid() and path.resolve() in _HELD
+        if host != socket.gethostname() or mine or (pid != os.getpid() and _pid_alive(pid)):
+            where = "" if host == socket.gethostname() else f" on host {host}"
+            gone = (
+                f"; if that process is gone, delete {path}" if host != socket.gethostname() else ""
+            )
+            raise FolderInUse(
+                f"{folder} is in use by another training run (pid {pid}{where}, since {since}): "
+                f"wait for it to end or stop it, or train into another --out{gone}"
+            )
+        _take_over(path, holder)
+    else:
+        raise FolderInUse(f"{folder}: could not take its lock {path} (it keeps changing hands)")
+    _HELD.add(path.resolve())
+    try:
+        yield path
+    finally:
+        _HELD.discard(path.resolve())
+        try:
+            if _read_lock(path) == _read_record(record):
+                path.unlink()
+        except (ValueError, OSError):
+            pass
+
+
+def _read_record(record: str) -> tuple[int, str, str]:
+    pid, host, since = record.split("\n")[:3]
+    return int(pid), host, since
+
+
+def _take_over(path: Path, stale: tuple[int, str, str]) -> None:
+    """Remove the stale lock ``stale`` at ``path``, unless another process replaced it meanwhile:
+    renamed aside first (atomic), and put back if what was renamed is no longer the stale one."""
+    aside = path.with_name(f"{path.name}.{os.getpid()}.stale")
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        return
+    try:
+        if _read_lock(aside) != stale:  # a live process's lock, taken since we read: restore it
+            try:
+                os.link(aside, path)
+            except OSError:
+                pass
+    except ValueError:
+        pass
+    finally:
+        aside.unlink(missing_ok=True)
 
 
 # -- resume ----------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_see
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -54,6 +55,7 @@ from pamerge.run_folder import (
     checkpoint_payload,
     episode_row,
     load_replay,
+    locked,
     policy_payload,
     replay_name,
     resume_from,
@@ -106,16 +108,18 @@ def train(
         _check_parallel(preset)
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not later
         check_writable_dir(out)
-    if not resume and (out / CHECKPOINT).exists():
-        raise FileExistsError(
-            f"{out} already holds a run; pass resume=True (--resume) or choose a new --out"
-        )
-    resumed = resume_from(out, run, total) if resume else None
-    if resumed is None:
-        out.mkdir(parents=True, exist_ok=True)
-        write_config(out, run)
-    loop = train_parallel if parallel else _train_sequential
-    loop(run, out, total, resumed=resumed, progress=progress)
+    # One training per run folder at a time, for the whole run (two would mix their files).
+    with locked(out) if out.is_dir() else contextlib.nullcontext():
+        if not resume and (out / CHECKPOINT).exists():
+            raise FileExistsError(
+                f"{out} already holds a run; pass resume=True (--resume) or choose a new --out"
+            )
+        resumed = resume_from(out, run, total) if resume else None
+        if resumed is None:
+            out.mkdir(parents=True, exist_ok=True)
+            write_config(out, run)
+        loop = train_parallel if parallel else _train_sequential
+        loop(run, out, total, resumed=resumed, progress=progress)
     return out
 
 

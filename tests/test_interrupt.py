@@ -188,6 +188,7 @@ def test_sigterm_stops_training_which_can_resume(command, tmp_path: Path) -> Non
     assert rc == 143 and "Traceback" not in err, err
     assert "a training run can continue with --resume" in err
     assert c.left() == [] and c.sumo_folders() == []
+    assert not (run / ".lock").exists()  # the run folder's lock goes with the run
 
 
 @needs_proc

@@ -5,6 +5,9 @@ resumes real folders in test_train.py and test_parallel.py."""
 from __future__ import annotations
 
 import json
+import os
+import socket
+import subprocess
 
 import numpy as np
 import pytest
@@ -12,17 +15,22 @@ import torch
 
 from pamerge.checkpoint import CheckpointError
 from pamerge.config import PRESETS
+from pamerge.replay import ReplayBuffer
 from pamerge.run_folder import (
+    LOCK,
     METRICS_COLUMNS,
     VALIDATION_COLUMNS,
+    FolderInUse,
     RunConfig,
     checkpoint_payload,
     episode_row,
+    locked,
     read_config,
     read_csv,
     read_metrics,
     read_validation,
     resume_from,
+    save_replay,
     with_updates,
     write_checkpoint,
     write_config,
@@ -117,7 +125,8 @@ def test_csv_files_round_trip_and_read_as_arrays(tmp_path):
 def _checkpoint(folder, run, episode=2, **extra):
     net = torch.nn.Linear(2, 2)
     replay = f"replay-e{episode}.npz"
-    (folder / replay).write_bytes(b"")
+    sc, tc = run.preset.scenario, run.preset.train  # an empty replay of the run's shape
+    save_replay(folder / replay, ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window))
     payload = checkpoint_payload(
         run,
         episode=episode,
@@ -166,3 +175,53 @@ def test_a_pending_episode_is_not_yet_a_row(tmp_path):
     write_csv(tmp_path / "metrics.csv", ("episode", "wall_time"), [{"episode": 0, "wall_time": 5}])
     resumed = resume_from(tmp_path, parallel, 4)
     assert [r["episode"] for r in resumed.rows] == ["0"] and resumed.elapsed == 12.5
+
+
+def _lock_of(pid: int, host: str | None = None) -> str:
+    return f"{pid}\n{host or socket.gethostname()}\n2026-12-18 10:00:00\n"
+
+
+def test_the_lock_is_held_for_the_block_and_removed_after_it(tmp_path):
+    with locked(tmp_path) as path:
+        assert path == tmp_path / LOCK
+        assert path.read_text().split("\n")[:2] == [str(os.getpid()), socket.gethostname()]
+        with pytest.raises(FolderInUse) as info:  # a second holder, even this process
+            with locked(tmp_path):
+                pass
+        assert f"is in use by another training run (pid {os.getpid()}, since " in str(info.value)
+    assert not path.exists()
+    with pytest.raises(KeyError), locked(tmp_path):  # an error in the block releases it too
+        raise KeyError("x")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_live_holder_is_named_and_a_dead_ones_lock_is_taken_over(tmp_path):
+    alive = subprocess.Popen(["sleep", "30"])
+    try:
+        (tmp_path / LOCK).write_text(_lock_of(alive.pid))
+        with pytest.raises(FolderInUse) as info, locked(tmp_path):
+            pass
+        assert f"pid {alive.pid}, since 2026-12-18 10:00:00): wait for it to end" in str(info.value)
+        assert "\n" not in str(info.value)
+    finally:
+        alive.kill()
+        alive.wait()
+    (tmp_path / LOCK).write_text(_lock_of(alive.pid))  # now a dead pid: a stale lock
+    with locked(tmp_path) as path:
+        assert path.read_text().startswith(f"{os.getpid()}\n")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / LOCK).write_text(_lock_of(os.getpid()))  # our own pid, reused: not ours, stale
+    with locked(tmp_path):
+        pass
+
+
+def test_a_lock_from_another_host_or_unreadable_is_refused_saying_what_to_do(tmp_path):
+    (tmp_path / LOCK).write_text(_lock_of(1, "elsewhere"))
+    with pytest.raises(FolderInUse) as info, locked(tmp_path):
+        pass
+    assert "(pid 1 on host elsewhere, since" in str(info.value)
+    assert f"if that process is gone, delete {tmp_path / LOCK}" in str(info.value)
+    (tmp_path / LOCK).write_text("garbage")
+    with pytest.raises(FolderInUse, match="has a lock file that cannot be read"), locked(tmp_path):
+        pass
+    assert (tmp_path / LOCK).read_text() == "garbage"  # left for the user to judge

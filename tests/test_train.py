@@ -1,6 +1,7 @@
 """Training end to end on real SUMO: runs, resumes exactly after a kill, refuses bad checkpoints."""
 
 import csv
+import json
 import subprocess
 from dataclasses import replace
 from pathlib import Path
@@ -236,3 +237,40 @@ def test_train_arguments_are_refused_before_any_work(tmp_path, no_simulation, kw
         train(preset, "pa-qmix", 0, out, **args)
     assert message in str(info.value) and "\n" not in str(info.value)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_two_trainings_never_write_one_run_folder(tmp_path, capsys):
+    """A second ``pamerge train`` (fresh or --resume) into a folder a live training holds is refused
+    naming the holder; the folder stays the first run's, and its lock goes with it."""
+    import os
+    import sys
+    import time
+
+    from pamerge.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--preset", "tiny", "--episodes", "3", "--out", str(out), "--no-progress"]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "pamerge.cli", *argv, "--seed", "0"],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / ".lock").exists():
+            assert first.poll() is None, first.stderr.read()
+            assert time.monotonic() < deadline, "the first training never took the lock"
+            time.sleep(0.02)
+        for extra in (["--seed", "1"], ["--seed", "0", "--resume"]):
+            assert main([*argv, *extra]) == 2
+            err = capsys.readouterr().err
+            assert f"is in use by another training run (pid {first.pid}, since " in err, err
+        assert first.wait(timeout=300) == 0, first.stderr.read()
+    finally:
+        first.kill()
+        first.wait()
+    assert json.loads((out / "config.json").read_text())["seed"] == 0
+    assert load_checkpoint(out / "policy.pt")["seed"] == 0
+    assert not (out / ".lock").exists()
