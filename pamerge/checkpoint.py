@@ -18,6 +18,7 @@ import io
 import math
 import os
 import pickletools
+import re
 import tempfile
 import warnings
 import zipfile
@@ -125,8 +126,23 @@ def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
     atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
+MAX_BYTES = 2 * 2**30
+"""Largest checkpoint file read (2 GiB): a ``checkpoint.pt`` of the paper preset is about 3 MB (weights,
+targets and optimiser state; the replay memory is a file of its own), so anything near this is no
+pamerge checkpoint, and it is refused before a byte of it is unpickled."""
+MAX_PICKLE_BYTES = 64 * 2**20
+"""Largest pickle read inside a checkpoint (64 MiB): the pickle holds only the structure (names,
+numbers, references to the tensor records), tens of kB for the presets shipped."""
+
+
 def load_checkpoint(path: Path | str) -> dict[str, Any]:
-    """Load and check a checkpoint; any problem raises :class:`CheckpointError` with a clear message."""
+    """Load and check a checkpoint; any problem raises :class:`CheckpointError` with a clear message.
+
+    Before ``torch.load`` unpickles anything: the file must be at most :data:`MAX_BYTES`, a complete
+    zip archive (``torch.save``'s format) whose members all match their CRCs (a flipped byte in a
+    weight would otherwise load silently and evaluate wrong numbers), with a pickle of at most
+    :data:`MAX_PICKLE_BYTES`. After: the format tag and version, and every field of the right type.
+    """
     import torch
 
     if not isinstance(path, (str, os.PathLike)) or not str(path).strip():
@@ -138,17 +154,16 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         )
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    _check_archive(path)
     try:
-        with (
-            warnings.catch_warnings()
-        ):  # a foreign pickle's protocol warning would precede the one-line error
+        # a foreign pickle's protocol warning would precede the one-line error
+        with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Detected pickle protocol")
             data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         foreign = _code_references(path)
-        if (
-            foreign or "unsupported global" in str(err).lower()
-        ):  # the weights-only unpickler met a foreign object
+        # the weights-only unpickler met a foreign object
+        if foreign or "unsupported global" in str(err).lower():
             what = f" ({', '.join(foreign[:3])})" if foreign else ""
             raise CheckpointError(
                 f"checkpoint {path} holds references to code{what}, which a pamerge checkpoint "
@@ -168,8 +183,11 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
     for key in ("algo", "preset", "agent", "mixer"):
         if key not in data:
             raise CheckpointError(f"checkpoint {path} lacks {key!r}; it is incomplete")
-    if data["algo"] not in ALGOS:
-        raise CheckpointError(f"checkpoint {path} has algo {data['algo']!r}; known: {list(ALGOS)}")
+    if not isinstance(data["algo"], str) or data["algo"] not in ALGOS:
+        raise CheckpointError(
+            f"checkpoint {path} has algo {data['algo']!r:.60}; known: {list(ALGOS)}"
+        )
+    _check_fields(path, data)
     for part in ("agent", "mixer"):
         bad = _non_finite(data[part])
         if bad:
@@ -178,6 +196,112 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
                 f"it cannot drive a policy (was training diverging?)"
             )
     return data
+
+
+def _check_archive(path: Path) -> None:
+    """Refuse, reading no more than the zip directory and streaming the members through their CRCs,
+    a file too large, not a complete zip archive (truncated, or not ``torch.save``'s format; a
+    foreign pickle is named as such), or with a member whose bytes changed."""
+    size = path.stat().st_size
+    if size > MAX_BYTES:
+        raise CheckpointError(
+            f"checkpoint {path} is {size / 2**30:.1f} GiB, more than any pamerge checkpoint (at "
+            f"most {MAX_BYTES / 2**30:.0f} GiB; the paper preset's is about 3 MB); refusing to read it"
+        )
+    if not zipfile.is_zipfile(path):  # reads the end of the file only
+        foreign = _code_references(path)
+        if foreign:
+            raise CheckpointError(
+                f"checkpoint {path} holds references to code ({', '.join(foreign[:3])}), which a "
+                f"pamerge checkpoint never contains; refusing to load it"
+            )
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or corrupted and cannot be read (not a complete "
+            f"zip archive, which torch.save writes)"
+        )
+    try:
+        with zipfile.ZipFile(path) as z:
+            big = [i for i in z.infolist() if i.filename.endswith(".pkl")]
+            big = [i for i in big if i.file_size > MAX_PICKLE_BYTES]
+            if big:
+                raise CheckpointError(
+                    f"checkpoint {path} holds a pickle of {big[0].file_size:,} bytes "
+                    f"({big[0].filename}); a pamerge checkpoint's is tens of kB (at most "
+                    f"{MAX_PICKLE_BYTES:,} read); refusing to load it"
+                )
+            bad = z.testzip()  # every member through its CRC-32, in chunks
+    except CheckpointError:
+        raise
+    except Exception as err:  # a damaged directory or member header
+        raise CheckpointError(
+            f"checkpoint {path} is truncated or corrupted and cannot be read "
+            f"({type(err).__name__}: {' '.join(str(err).split())[:120]})"
+        ) from None
+    if bad is not None:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupted: its record {bad} does not match its CRC-32 (bytes "
+            f"changed since it was written); refusing to load it"
+        )
+
+
+_INT_FIELDS = ("episode", "episodes", "total_steps", "seed")
+_DICT_FIELDS = ("learner", "config")
+_OPTIONAL_DICT_FIELDS = ("best", "pending", "validation")
+
+
+def _check_fields(path: Path, data: dict[str, Any]) -> None:
+    """Every field the library reads must have its type: a wrong one (a string for the weights, a
+    preset that is none) is refused here, naming the field, not met later as a ``TypeError``."""
+    import torch
+
+    from pamerge.config import Preset
+
+    def refuse(field: str, value: Any, want: str) -> CheckpointError:
+        return CheckpointError(
+            f"checkpoint {path} has {field} = {_short(value)}, not {want}; it is damaged or was "
+            f"not written by pamerge"
+        )
+
+    for part in ("agent", "mixer"):
+        state = data[part]
+        if not isinstance(state, dict) or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+        ):
+            raise refuse(part, state, "a state dict (names to tensors)")
+    if not isinstance(data["preset"], dict):
+        raise refuse("preset", data["preset"], "a preset record")
+    try:
+        Preset.from_dict(data["preset"])
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        text = " ".join(str(err).split())[:160]
+        raise CheckpointError(
+            f"checkpoint {path} has a preset that does not rebuild ({type(err).__name__}: {text})"
+        ) from None
+    for key in _INT_FIELDS:
+        if key in data and (isinstance(data[key], bool) or not isinstance(data[key], int)):
+            raise refuse(key, data[key], "an integer")
+    for key in _DICT_FIELDS:
+        if key in data and not isinstance(data[key], dict):
+            raise refuse(key, data[key], "a dict")
+    for key in _OPTIONAL_DICT_FIELDS:
+        if data.get(key) is not None and not isinstance(data[key], dict):
+            raise refuse(key, data[key], "a dict or None")
+    replay = data.get("replay_file")
+    # a bare file name beside the checkpoint: never a path that would reach outside the run folder
+    if replay is not None and (
+        not isinstance(replay, str) or not re.fullmatch(r"replay-e\d+\.npz", replay)
+    ):
+        raise refuse("replay_file", replay, "a file name replay-e<episode>.npz")
+    if "numpy_rng" in data and not isinstance(data["numpy_rng"], str):
+        raise refuse("numpy_rng", data["numpy_rng"], "a JSON string")
+    if "torch_rng" in data and not isinstance(data["torch_rng"], torch.Tensor):
+        raise refuse("torch_rng", data["torch_rng"], "a tensor")
+
+
+def _short(value: Any) -> str:
+    """``repr(value)`` of a field, cut to 60 characters, its type named when cut."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:50]}... ({type(value).__name__})"
 
 
 def _non_finite(state: Any) -> str | None:
@@ -205,11 +329,16 @@ _SAFE_MODULES = ("torch", "collections", "_codecs")
 def _code_references(path: Path) -> list[str]:
     """Globals (``module.name``) outside torch that the pickles in ``path`` refer to, read with
     :mod:`pickletools` (nothing is executed). Used to explain a refused file; [] if none or unreadable."""
-    try:
-        raw = path.read_bytes()
-        if zipfile.is_zipfile(io.BytesIO(raw)):
-            with zipfile.ZipFile(io.BytesIO(raw)) as z:
-                raw = b"".join(z.read(n) for n in z.namelist() if n.endswith(".pkl"))
+    try:  # never the whole of a large file: the pickles of an archive, else the first bytes
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as z:
+                names = [i.filename for i in z.infolist() if i.filename.endswith(".pkl")]
+                if any(z.getinfo(n).file_size > MAX_PICKLE_BYTES for n in names):
+                    return []
+                raw = b"".join(z.read(n) for n in names)
+        else:
+            with open(path, "rb") as fh:
+                raw = fh.read(MAX_PICKLE_BYTES)
     except (OSError, zipfile.BadZipFile, ValueError, RuntimeError, EOFError):
         return []
     found = []
