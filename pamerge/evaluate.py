@@ -169,7 +169,12 @@ def checkpoint_specs(
     first: Preset | None = None
     for arg in args:
         label, path = parse_checkpoint_arg(arg)
-        if out is not None and Path(out).exists() and os.path.samefile(out, path):
+        if (
+            out is not None
+            and Path(out).exists()
+            and Path(path).exists()
+            and os.path.samefile(out, path)
+        ):
             raise ValueError(
                 f"--out = {str(out)!r} is the checkpoint {path} given to evaluate: writing the "
                 f"result would overwrite it; give another file, e.g. evaluation.json"

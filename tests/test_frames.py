@@ -38,7 +38,7 @@ def test_episode_frames_are_the_env_drawn_at_the_chosen_steps(backend: str) -> N
 
 
 def test_same_seed_same_frames() -> None:
-    env = MergeEnv(ScenarioConfig(n_vehicles=3, max_steps=60), backend="highway")
+    env = MergeEnv(ScenarioConfig(n_vehicles=3, depart_max=6.0, max_steps=60), backend="highway")
     try:
         a, b = (episode_frames(env, RandomPolicy(1), seed=5, width=200, height=50) for _ in "ab")
         assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))

@@ -232,6 +232,8 @@ SCRIPTS = {
         "from pamerge.record import record_episode\n"
         "p = PRESETS['paper']\n"
         "env = MergeEnv(p.scenario, p.reward, controller='idm')\n"
+        # the env's SUMO folder exists from here on, before record_episode runs: a mark once it steps
+        "env.snapshot_hooks.append(lambda s: open(sys.argv[1] + '.stepping', 'w').close())\n"
         "try:\n"
         "    record_episode(make_policy('idm'), env, 1, sys.argv[1])\n"
         "finally:\n"
@@ -249,7 +251,11 @@ def test_sigterm_stops_the_library_calls_outside_the_cli(
     """A script calling evaluate() or record_episode() gets the same: envs closed, exit status 143."""
     out = tmp_path / "episode.rrd"
     c = command([str(out)], script=SCRIPTS[what])
-    c.wait_until(lambda: len(c.sumo_folders()) >= 1, "simulation")
+    stepping = Path(f"{out}.stepping")  # (the record_episode script's mark: inside the call)
+    c.wait_until(
+        lambda: len(c.sumo_folders()) >= 1 and (what != "record_episode" or stepping.exists()),
+        "simulation",
+    )
     rc, _, err = c.stop(signal.SIGTERM, group=False)
     _assert_stopped_cleanly(c, rc, err, 143, out)
 

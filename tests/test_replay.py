@@ -39,7 +39,7 @@ def _fill(env: MergeEnv, buf: ReplayBuffer, episodes: int, seed: int = 0):
 
 @pytest.fixture(scope="module")
 def env():
-    e = MergeEnv(ScenarioConfig(n_vehicles=5, depart_max=20.0, max_steps=150), seed=0)
+    e = MergeEnv(ScenarioConfig(n_vehicles=5, depart_max=15.0, max_steps=150), seed=0)
     yield e
     e.close()
 
