@@ -14,6 +14,7 @@ format and safe writing. Importing it needs no torch (loading and saving do).
 
 from __future__ import annotations
 
+import errno
 import io
 import math
 import os
@@ -65,6 +66,15 @@ def atomic_write(path: Path | str, write: Callable[[Path], None]) -> None:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o644)  # mkstemp makes files private; a run folder is meant to be shared
         os.replace(tmp, path)
+    except OSError as err:  # named after the file meant, not the temporary one
+        if err.errno == errno.ENOSPC:
+            raise OSError(
+                err.errno,
+                f"No space left on device ({path.name} not written: what was there is kept; free "
+                f"space and run again)",
+                str(path),
+            ) from None
+        raise OSError(err.errno, err.strerror or str(err), str(path)) from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -123,7 +133,11 @@ def save_checkpoint(path: Path | str, payload: dict[str, Any]) -> None:
     import torch  # here, not at import: atomic_write and the checks need no torch
 
     data = {"format": FORMAT, "version": VERSION, **payload}
-    atomic_write(path, lambda tmp: torch.save(data, tmp))
+    # Serialised in memory (a few MB), then written by Python: a full disk is then an OSError saying
+    # so, where torch's own writer reports only "[enforce fail at inline_container.cc] unexpected pos".
+    buffer = io.BytesIO()
+    torch.save(data, buffer)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buffer.getbuffer()))
 
 
 MAX_BYTES = 2 * 2**30

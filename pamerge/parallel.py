@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import pickle
 import time
 import traceback
 from pathlib import Path
@@ -40,7 +41,7 @@ from tqdm.auto import tqdm
 
 from pamerge.algorithms import get_algorithm
 from pamerge.analysis import EpisodeAttention, neighbour_masks
-from pamerge.checkpoint import save_checkpoint
+from pamerge.checkpoint import CheckpointError, save_checkpoint
 from pamerge.config import Preset
 from pamerge.env import MergeEnv
 from pamerge.qmix import (
@@ -54,12 +55,14 @@ from pamerge.qmix import (
 )
 from pamerge.replay import ReplayBuffer
 from pamerge.run_folder import (
+    CHECKPOINT,
     PARALLEL,
     POLICY,
     Resumed,
     RunConfig,
     checkpoint_payload,
     episode_row,
+    load_replay,
     policy_payload,
     replay_name,
     save_replay,
@@ -90,11 +93,38 @@ def _to_checkpoint(pending: dict[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
-def _from_checkpoint(pending: dict[str, Any] | None) -> dict[str, Any] | None:
-    """Inverse of :func:`_to_checkpoint`."""
+def _from_checkpoint(
+    pending: dict[str, Any] | None, preset: Preset, where: Path | str = CHECKPOINT
+) -> dict[str, Any] | None:
+    """Inverse of :func:`_to_checkpoint`, checked: records of ``preset``'s fleet, one length, and the
+    counts and row the loop reads (else a :class:`~pamerge.checkpoint.CheckpointError` naming
+    ``where``, the checkpoint, before the learning process would meet them)."""
     if pending is None:
         return None
-    return {**pending, "records": {k: v.numpy() for k, v in pending["records"].items()}}
+
+    def damaged(what: str) -> CheckpointError:
+        return CheckpointError(
+            f"{where} holds a damaged pending episode ({what}); the run cannot resume from it"
+        )
+
+    if not isinstance(pending, dict) or not isinstance(pending.get("records"), dict):
+        raise damaged("no records")
+    for key in ("episode", "n_updates"):
+        if isinstance(pending.get(key), bool) or not isinstance(pending.get(key), int):
+            raise damaged(f"{key} = {pending.get(key)!r:.40} is not an integer")
+    if not isinstance(pending.get("row"), dict) or "wall_time" not in pending["row"]:
+        raise damaged("no metrics row")
+    records = pending["records"]
+    want = {"has_next", *ReplayBuffer.FIELDS}
+    if set(records) != want or not all(isinstance(v, torch.Tensor) for v in records.values()):
+        raise damaged(f"records {sorted(map(str, records))} are not the replay's {sorted(want)}")
+    n = preset.scenario.n_vehicles
+    lengths = {int(v.shape[0]) if v.dim() else -1 for v in records.values()}
+    if len(lengths) != 1 or any(
+        tuple(records[k].shape[1:2]) != (n,) for k in ("kin", "nbr", "alive", "actions")
+    ):
+        raise damaged(f"records of other lengths or fleets than {n} vehicles")
+    return {**pending, "records": {k: v.numpy() for k, v in records.items()}}
 
 
 def sampling_rng(seed: int) -> np.random.Generator:
@@ -116,7 +146,9 @@ def _learner_main(
         if state.get("rng"):
             rng.bit_generator.state = json.loads(state["rng"])
         replay = (
-            ReplayBuffer.load(state["replay"])
+            load_replay(
+                state["replay"]
+            )  # a damaged file: the CheckpointError the sequential loop gives
             if state.get("replay")
             else ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
         )
@@ -152,11 +184,35 @@ def _learner_main(
             )
     except (KeyboardInterrupt, EOFError, BrokenPipeError):
         return
-    except BaseException:
+    except BaseException as err:
         try:
-            conn.send(("error", traceback.format_exc()))
+            conn.send(("error", _sendable(err), traceback.format_exc()))
         except (BrokenPipeError, OSError):
             pass
+
+
+def _sendable(err: BaseException) -> BaseException:
+    """``err`` if it survives pickling unchanged (to be raised again in the acting process as the
+    sequential loop would have raised it), else a ``RuntimeError`` saying what it was."""
+    try:
+        again = pickle.loads(pickle.dumps(err))
+        if type(again) is type(err) and str(again) == str(err):
+            return err
+    except Exception:
+        pass
+    return RuntimeError(f"{type(err).__name__}: {err}")
+
+
+class _RemoteTraceback(Exception):
+    """The learning process's traceback, chained under the error it raised (``--debug`` shows it)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+# Raised again as they are (they name their file, as the sequential loop's do); any other failure of
+# the learning process becomes a RuntimeError naming it: one line either way.
+_AS_THEY_ARE = (CheckpointError, OSError)
 
 
 class _LearningProcess:
@@ -175,8 +231,9 @@ class _LearningProcess:
         child.close()
         try:
             self.receive("ready")
-        except RuntimeError as err:
-            if "died" not in str(err):
+        except BaseException as err:
+            self.close()  # it failed to start (e.g. on a damaged replay file): it must not linger
+            if not isinstance(err, RuntimeError) or "died" not in str(err):
                 raise
             raise RuntimeError(
                 "the learning process could not start. A script that calls train(parallel=True) "
@@ -197,7 +254,17 @@ class _LearningProcess:
                 f"checkpoint is kept, continue with --resume"
             ) from None
         if msg[0] == "error":
-            raise RuntimeError(f"the learning process failed:\n{msg[1]}")
+            err, tb = msg[1], msg[2]
+            if not isinstance(err, _AS_THEY_ARE):
+                text = f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"
+                err = RuntimeError(
+                    f"the learning process could not start from the run's state ({text}); the "
+                    f"checkpoint is damaged or does not fit this configuration"
+                    if kind == "ready"
+                    else f"the learning process failed ({text}); the last checkpoint is kept, "
+                    f"continue with --resume"
+                )
+            raise err from _RemoteTraceback(tb)
         if msg[0] == "diverged":
             raise TrainingDiverged(
                 f"the loss became {msg[2]} in the updates of episode {msg[1]}; stopped. The "
@@ -245,7 +312,7 @@ def train_parallel(
         }
         resumed.restore_rngs(rng)
         start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
-        pending = _from_checkpoint(ck["pending"])
+        pending = _from_checkpoint(ck.get("pending"), preset, out / CHECKPOINT)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread per process: the two processes take the two cores
     env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
@@ -274,10 +341,7 @@ def train_parallel(
             pending=_to_checkpoint(pending),
             sampling_rng=sampling,
         )
-        # metrics.csv first: a crash in between leaves rows beyond the checkpoint (resume drops them),
-        # never a checkpoint beyond its rows (resume refuses a history with a gap)
-        write_metrics(out, rows)
-        write_checkpoint(out, payload)
+        write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 
     k, inflight = start, None
     try:

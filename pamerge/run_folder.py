@@ -467,17 +467,39 @@ def load_replay(path: Path | str) -> ReplayBuffer:
         ) from None
 
 
-def write_checkpoint(folder: Path | str, payload: dict[str, Any]) -> None:
-    """Save ``folder/checkpoint.pt`` (atomically), then remove the replay files it no longer names.
+def write_checkpoint(
+    folder: Path | str, payload: dict[str, Any], rows: Sequence[Mapping[str, Any]] | None = None
+) -> None:
+    """Save ``folder/checkpoint.pt`` (atomically), then remove the replay files it no longer names;
+    with ``rows``, write them to ``metrics.csv`` first.
 
     The replay file ``payload["replay_file"]`` must be written first: a crash in between leaves the
-    previous checkpoint with its own replay file.
+    previous checkpoint with its own replay file. ``metrics.csv`` goes before the checkpoint, so a
+    crash between the two leaves rows beyond the checkpoint (resume drops them), never a checkpoint
+    ahead of its rows (resume refuses a history with a gap). When a write fails (a full disk), the
+    previous checkpoint stays as it was and the new replay file, which nothing names, is removed.
     """
     folder = Path(folder)
-    save_checkpoint(folder / CHECKPOINT, payload)
+    try:
+        if rows is not None:
+            write_metrics(folder, rows)
+        save_checkpoint(folder / CHECKPOINT, payload)
+    except BaseException:
+        _drop_unnamed_replay(folder, payload["replay_file"])
+        raise
     for old in folder.glob("replay-e*.npz"):
         if old.name != payload["replay_file"]:
             old.unlink()
+
+
+def _drop_unnamed_replay(folder: Path, name: str) -> None:
+    """Remove ``folder/name`` unless the checkpoint in ``folder`` names it."""
+    try:
+        kept = load_checkpoint(folder / CHECKPOINT).get("replay_file")
+    except CheckpointError:  # none (a failed first checkpoint), or unreadable: nothing names it
+        kept = None
+    if kept != name:
+        (folder / name).unlink(missing_ok=True)
 
 
 # -- the lock --------------------------------------------------------------------------------------

@@ -213,10 +213,7 @@ def _train_sequential(
             best=validator.best,
             rng=rng,
         )
-        # metrics.csv first: a crash in between leaves rows beyond the checkpoint (resume drops them),
-        # never a checkpoint beyond its rows (resume refuses a history with a gap)
-        write_metrics(out, rows)
-        write_checkpoint(out, payload)
+        write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 
     # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
     # thread count makes a seed give the same numbers on every machine (reductions depend on it).

@@ -147,3 +147,22 @@ def test_a_pickle_above_the_limit_is_refused(
     monkeypatch.setattr(checkpoint, "MAX_PICKLE_BYTES", 1000)
     with pytest.raises(CheckpointError, match=r"holds a pickle of [\d,]+ bytes \(.*data.pkl\)"):
         load_checkpoint(policy_path("pa-qmix"))
+
+
+def test_a_write_failing_for_space_names_the_file_and_keeps_the_old_one(tmp_path: Path) -> None:
+    """Where no small file system can be mounted (test_train.py fills a real one): the writer fails
+    as a full disk makes it fail, half-way through."""
+    import errno
+
+    path = tmp_path / "metrics.csv"
+    path.write_text("old")
+
+    def half_then_full(tmp: Path) -> None:
+        tmp.write_text("half a fi")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as info:
+        checkpoint.atomic_write(path, half_then_full)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(path)
+    assert info.value.strerror.startswith("No space left on device (metrics.csv not written")
+    assert path.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["metrics.csv"]

@@ -128,3 +128,124 @@ def test_schedules_do_not_mix_on_resume(tmp_path, capsys):
         != 0
     )
     assert "trained with --parallel; resume it with --parallel" in capsys.readouterr().err
+
+
+# -- the learning process's failures reach the user as the sequential loop's do: one line -----------
+FAST_SETS = [
+    *("--set", "scenario.n_vehicles=3", "--set", "scenario.depart_max=4.0"),
+    *("--set", "scenario.max_steps=80", "--set", "train.batch_size=16"),
+    *("--set", "train.learning_starts=16", "--set", "train.update_every=2"),
+]
+
+
+def _train_argv(out: Path, episodes: int, *extra: str) -> list[str]:
+    return [
+        "train",
+        "--preset",
+        "tiny",
+        *FAST_SETS,
+        "--seed",
+        "3",
+        "--episodes",
+        str(episodes),
+        "--out",
+        str(out),
+        "--parallel",
+        "--no-progress",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def parallel_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("parallel") / "run"
+    assert main(_train_argv(out, 2)) == 0
+    return out
+
+
+def _flip_replay_record(folder: Path) -> None:
+    """16 bytes flipped inside the replay's kinematics: its header reads, the record fails its CRC."""
+    import struct
+    import zipfile
+
+    (replay,) = folder.glob("replay-e*.npz")
+    with zipfile.ZipFile(replay) as z:
+        info = z.getinfo("kin.npy")
+    blob = bytearray(replay.read_bytes())
+    name_len, extra_len = struct.unpack(
+        "<HH", blob[info.header_offset + 26 : info.header_offset + 30]
+    )
+    start = info.header_offset + 30 + name_len + extra_len + info.file_size // 2
+    for i in range(16):
+        blob[start + i] ^= 0xFF
+    replay.write_bytes(bytes(blob))
+
+
+def _damage_checkpoint(change) -> callable:
+    def damage(folder: Path) -> None:
+        from pamerge.checkpoint import save_checkpoint
+
+        ck = load_checkpoint(folder / "checkpoint.pt")
+        change(ck)
+        save_checkpoint(
+            folder / "checkpoint.pt",
+            {k: v for k, v in ck.items() if k not in ("format", "version")},
+        )
+
+    return damage
+
+
+def _wrong_learner_shape(ck: dict) -> None:
+    name = next(iter(ck["learner"]["agent"]))
+    ck["learner"]["agent"][name] = torch.zeros(1)
+
+
+def _garbage_sampling_rng(ck: dict) -> None:
+    ck["sampling_rng"] = "not json"
+
+
+LEARNER_FAILURES = [
+    (
+        "corrupted replay record",
+        _flip_replay_record,
+        "is truncated or corrupted (BadZipFile); the run cannot resume from it",
+    ),
+    (
+        "pending records tampered",
+        _damage_checkpoint(lambda ck: ck["pending"]["records"].pop("kin")),
+        "checkpoint.pt holds a damaged pending episode (records [",
+    ),
+    (
+        "learner state of another shape",
+        _damage_checkpoint(_wrong_learner_shape),
+        "the learning process could not start from the run's state (ValueError: the checkpoint "
+        "does not fit this configuration/algorithm: Error(s) in loading state_dict",
+    ),
+    (
+        "sampling generator garbage",
+        _damage_checkpoint(_garbage_sampling_rng),
+        "the learning process could not start from the run's state (JSONDecodeError: Expecting "
+        "value: line 1 column 1 (char 0)); the checkpoint is damaged or does not fit",
+    ),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "damage, said", [c[1:] for c in LEARNER_FAILURES], ids=[c[0] for c in LEARNER_FAILURES]
+)
+def test_a_learning_process_failure_is_one_line_and_stops_it(
+    parallel_run, tmp_path, capsys, damage, said
+):
+    import multiprocessing as mp
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(parallel_run, copy)
+    damage(copy)
+    assert main(_train_argv(copy, 3, "--resume")) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pamerge: error: ") and err.count("\n") == 1, err
+    assert said in err and "Traceback" not in err, err
+    assert mp.active_children() == []  # the learning process is gone
+    assert not (copy / ".lock").exists()

@@ -274,3 +274,71 @@ def test_two_trainings_never_write_one_run_folder(tmp_path, capsys):
     assert json.loads((out / "config.json").read_text())["seed"] == 0
     assert load_checkpoint(out / "policy.pt")["seed"] == 0
     assert not (out / ".lock").exists()
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A real 8 MiB file system (tmpfs) to fill; skipped where none can be mounted (not root)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    made = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(disk)], capture_output=True
+    )
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({made.stderr.decode().strip()[:80]})")
+    yield disk
+    subprocess.run(["umount", str(disk)], check=False)
+
+
+def _fill(disk: Path, leave: int) -> Path:
+    """Fill ``disk`` but for about ``leave`` bytes; returns the filler file."""
+    filler = disk / "filler"
+    with open(filler, "wb") as fh:
+        try:
+            while True:
+                fh.write(b"\0" * 65536)
+                fh.flush()
+        except OSError:
+            pass
+    with open(filler, "r+b") as fh:
+        fh.truncate(max(0, filler.stat().st_size - leave))
+    return filler
+
+
+@pytest.fixture(scope="module")
+def two_and_three(tmp_path_factory):
+    """A 2-episode run to continue, and the uninterrupted 3-episode run it must become."""
+    root = tmp_path_factory.mktemp("disk-runs")
+    full = train(FAST, "pa-qmix", 0, root / "full", episodes=3, progress=False)
+    return train(FAST, "pa-qmix", 0, root / "run", episodes=2, progress=False), full
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("full_at", ["replay", "pt"])
+def test_a_full_disk_is_named_and_keeps_the_last_checkpoint(two_and_three, tiny_disk, full_at):
+    """The disk fills while the replay file is written (numpy's writer), or a .pt file (torch's)."""
+    import shutil
+
+    from pamerge.cli import error_line
+
+    first, full = two_and_three
+    run = tiny_disk / "run"
+    shutil.copytree(first, run)
+    kept = (run / "checkpoint.pt").read_bytes()
+    named = load_checkpoint(run / "checkpoint.pt")["replay_file"]
+    # room for the CSV rows; then for the next replay file too, not for a policy or a checkpoint
+    room = 16384 + ((run / named).stat().st_size + 65536 if full_at == "pt" else 0)
+    filler = _fill(tiny_disk, room)
+    with pytest.raises(OSError) as info:
+        train(FAST, "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
+    said = error_line(info.value)
+    assert f"{run}/" in said and ": No space left on device (" in said, said
+    assert "not written: what was there is kept" in said
+    assert (".pt:" if full_at == "pt" else ".npz:") in said, said
+    assert (run / "checkpoint.pt").read_bytes() == kept
+    assert sorted(p.name for p in run.glob("replay-e*")) == [named]  # no orphaned replay file
+    assert not list(run.glob(".*.tmp")) and not (run / ".lock").exists()
+    filler.unlink()  # space freed: the run continues exactly
+    train(FAST, "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
+    assert _rows(run) == _rows(full)
+    assert _same_weights(run / "policy.pt", full / "policy.pt")
