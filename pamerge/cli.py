@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="[LABEL=]PATH",
         help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
-        "by default the algorithm, so training seeds of one algorithm are pooled",
+        "by default the algorithm, so training seeds of one algorithm are pooled (one label, one "
+        "preset); a path that exists is read whole, '=' and all",
     )
     e.add_argument(
         "--policy",
