@@ -331,6 +331,7 @@ def train_parallel(
         payload = checkpoint_payload(
             run,
             episode=next_episode,
+            episodes=total,
             total_steps=total_steps,
             agent=learner.agent,
             mixer=learner.mixer,

@@ -31,6 +31,7 @@ import json
 import os
 import socket
 import time
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -85,6 +86,7 @@ __all__ = [
     "load_replay",
     "write_checkpoint",
     "resume_from",
+    "RescheduledWarning",
 ]
 
 CONFIG, METRICS, VALIDATION = "config.json", "metrics.csv", "validation.csv"
@@ -403,6 +405,7 @@ def checkpoint_payload(
     run: RunConfig,
     *,
     episode: int,
+    episodes: int,
     total_steps: int,
     agent: nn.Module,
     mixer: nn.Module,
@@ -412,7 +415,8 @@ def checkpoint_payload(
     rng: np.random.Generator,
     **extra: Any,
 ) -> dict[str, Any]:
-    """What ``checkpoint.pt`` holds: enough to continue the run exactly before episode ``episode``.
+    """What ``checkpoint.pt`` holds: enough to continue the run exactly before episode ``episode`` of
+    ``episodes`` (the total the run's schedules were computed for, e.g. the learning-rate decay).
 
     ``learner`` is :meth:`QMixLearner.state_dict <pamerge.qmix.QMixLearner.state_dict>` (networks,
     targets, optimiser); ``rng`` the run's exploration generator; the torch RNG state is taken here.
@@ -425,6 +429,7 @@ def checkpoint_payload(
         "preset": run.preset.to_dict(),
         "config": run.to_json(),
         "episode": episode,
+        "episodes": episodes,
         "total_steps": total_steps,
         "agent": agent.state_dict(),
         "mixer": mixer.state_dict(),
@@ -668,6 +673,33 @@ class Resumed:
         torch.set_rng_state(self.checkpoint["torch_rng"])
 
 
+class RescheduledWarning(UserWarning):
+    """A resumed run continues with another total than its learning-rate decay was scheduled for."""
+
+
+def _warn_rescheduled(ck: dict[str, Any], run: RunConfig, total: int) -> None:
+    """Say so when extending (or shortening) a run whose learning rate decays over its episodes.
+
+    The decay (:func:`pamerge.qmix.learning_rate`) runs from ``lr`` at the first episode to
+    ``lr * lr_decay_to`` at the last, so the episodes already done followed the old total's schedule; the
+    run continues on the new total's, which is not what an uninterrupted run of ``total`` episodes gives.
+    A killed run resumed with its own total is exact. Checkpoints written before the total was recorded
+    cannot be told apart, and stay silent.
+    """
+    decay = run.preset.train.lr_decay_to
+    scheduled = ck.get("episodes")
+    if decay == 1.0 or scheduled is None or int(scheduled) == total or int(ck["episode"]) == 0:
+        return
+    warnings.warn(
+        f"the learning rate decays over the run's episodes (train.lr_decay_to = {decay}): the "
+        f"{ck['episode']} episodes done followed the schedule of a {scheduled}-episode run, the rest "
+        f"follow a {total}-episode one, so the result is not that of an uninterrupted {total}-episode "
+        f"run (resuming with --episodes {scheduled} is exact)",
+        RescheduledWarning,
+        stacklevel=3,
+    )
+
+
 def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
     """The state the run ``run`` in ``folder`` continues from, checked before anything runs.
 
@@ -685,6 +717,7 @@ def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
             f"episodes = {total} is invalid: the run in {folder} has already done {ck['episode']} "
             f"episodes; --episodes is the total, so give at least {ck['episode']}"
         )
+    _warn_rescheduled(ck, run, total)
     recorded = _resume_config(folder, run)
     replay_file = folder / ck["replay_file"]
     if not replay_file.is_file():

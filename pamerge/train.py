@@ -205,6 +205,7 @@ def _train_sequential(
         payload = checkpoint_payload(
             run,
             episode=next_episode,
+            episodes=total,
             total_steps=total_steps,
             agent=learner.agent,
             mixer=learner.mixer,

@@ -342,3 +342,26 @@ def test_a_full_disk_is_named_and_keeps_the_last_checkpoint(two_and_three, tiny_
     train(FAST, "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
     assert _rows(run) == _rows(full)
     assert _same_weights(run / "policy.pt", full / "policy.pt")
+
+
+@pytest.mark.slow
+def test_extending_a_run_whose_learning_rate_decays_says_it_is_not_an_uninterrupted_run(tmp_path):
+    import warnings
+
+    from pamerge.run_folder import RescheduledWarning
+
+    decaying = replace(FAST, train=replace(FAST.train, lr_decay_to=0.5))
+    run = train(decaying, "vqmix", 0, tmp_path / "run", episodes=2, progress=False)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        train(decaying, "vqmix", 0, run, episodes=2, resume=True, progress=False)  # its own total
+    assert not [w for w in seen if issubclass(w.category, RescheduledWarning)]
+    with pytest.warns(RescheduledWarning, match="2-episode run, the rest follow a 3-episode one"):
+        train(decaying, "vqmix", 0, run, episodes=3, resume=True, progress=False)
+    assert load_checkpoint(run / "checkpoint.pt")["episodes"] == 3
+    # a constant learning rate has no schedule to break: extending is exact, and silent
+    flat = train(FAST, "vqmix", 0, tmp_path / "flat", episodes=2, progress=False)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        train(FAST, "vqmix", 0, flat, episodes=3, resume=True, progress=False)
+    assert not [w for w in seen if issubclass(w.category, RescheduledWarning)]
