@@ -130,6 +130,7 @@ def _checkpoint(folder, run, episode=2, **extra):
     payload = checkpoint_payload(
         run,
         episode=episode,
+        episodes=run.preset.train.episodes,
         total_steps=40,
         agent=net,
         mixer=net,
