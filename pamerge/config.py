@@ -419,6 +419,11 @@ class TrainConfig:
     """Validation scenarios per check (0 disables validation and ``best.pt``)."""
     reward_scale: float = 1.0
     """Multiply rewards by this inside the loss only (the paper's r(t) is ~10-30 per step; 1 = paper)."""
+    compile: bool = False
+    """Run the update's forward and backward through ``torch.compile`` (:class:`pamerge.qmix.QMixLearner`;
+    eager, with one warning, where it cannot compile). Not bit-identical to eager; the same seed still
+    gives the same run on one machine. Compiling costs time once per process, repaid only by a run with
+    many updates (the README's performance page has the figures)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self)
@@ -455,6 +460,8 @@ class TrainConfig:
                 _fail(self, name, getattr(self, name), "must be in [0, 1]")
         if self.eps_min > self.eps_start:
             _fail(self, "eps_min", self.eps_min, f"must be <= eps_start = {self.eps_start}")
+        if not isinstance(self.compile, bool):
+            _fail(self, "compile", self.compile, "must be True or False")
 
 
 @dataclass(frozen=True)

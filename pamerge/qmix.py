@@ -12,11 +12,17 @@ they contribute nothing to the max over next actions.
 Choices the paper leaves open (documented in TrainConfig): episode ends by time limit bootstrap (only
 a collision or the last vehicle leaving is terminal), optional double-Q targets, gradient-norm
 clipping, and a reward scale.
+
+Two ways to the same loss: :meth:`QMixLearner.reference_loss` writes it plainly (each network's
+``forward`` on all ``(B, N)`` slots); :meth:`QMixLearner.loss`, which training uses, gathers the alive
+agents' rows once and runs the networks' cheaper :meth:`~pamerge.nn.AgentQNetwork.values` on them
+(optionally compiled, ``TrainConfig.compile``). They agree up to float rounding (``tests/test_qmix.py``).
 """
 
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any
 
 import numpy as np
@@ -41,6 +47,7 @@ __all__ = [
     "EpsilonGreedyActor",
     "QMixLearner",
     "TrainingDiverged",
+    "CompiledValues",
 ]
 
 
@@ -132,6 +139,89 @@ class EpsilonGreedyActor:
         return Decision(epsilon_greedy(q, state.alive, self.epsilon, self.rng), q, attention)
 
 
+_MIN_ROWS = 2
+"""Fewest agent rows :func:`_loss_inputs` hands on: a compiled network (:class:`CompiledValues`) has one
+symbolic row count for every batch, and torch specialises counts of 0 and 1, so shorter lists get zero rows
+aimed at a spare slot."""
+
+
+def _alive_rows(obs: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The alive slots' rows ``(M, O)`` of ``obs`` ``(B, N, O)`` and their flat slot numbers ``b N + i``
+    ``(M,)``; padded to :data:`_MIN_ROWS` with zero rows in slot ``B N`` (a spare one, dropped later)."""
+    b, n, o = obs.shape
+    slots = np.flatnonzero(alive)  # (M,)
+    rows = obs.reshape(b * n, o)[slots]  # (M, O)
+    if len(slots) < _MIN_ROWS:
+        pad = _MIN_ROWS - len(slots)
+        slots = np.concatenate([slots, np.full(pad, b * n, slots.dtype)])
+        rows = np.concatenate([rows, np.zeros((pad, o), rows.dtype)])
+    return rows, slots
+
+
+def _loss_inputs(batch: Batch, reward_scale: float) -> tuple[Tensor, ...]:
+    """``batch`` as the tensors :meth:`QMixLearner._loss` reads: the alive agents' rows ``(M, O)``, their
+    actions ``(M,)`` and flat slot numbers ``(M,)`` (:func:`_alive_rows`); the next state's alive agents'
+    rows and slots (``M'``); the global states ``(B, N O)``; the scaled rewards and the done flags ``(B,)``."""
+    b, n, o = batch.obs.shape
+    rows, slots = _alive_rows(batch.obs, batch.alive)
+    next_rows, next_slots = _alive_rows(batch.next_obs, batch.next_alive)
+    actions = np.append(np.maximum(batch.actions.reshape(-1), 0), 0)[slots]  # (M,), spare slot: 0
+    return (
+        torch.from_numpy(rows),
+        torch.from_numpy(actions.astype(np.int64)),
+        torch.from_numpy(slots),
+        torch.from_numpy(next_rows),
+        torch.from_numpy(next_slots),
+        torch.from_numpy(batch.obs.reshape(b, n * o)),
+        torch.from_numpy(batch.next_obs.reshape(b, n * o)),
+        torch.from_numpy(batch.reward * np.float32(reward_scale)),
+        torch.from_numpy(batch.done),
+    )
+
+
+def _network_values(net: AgentQNetwork, rows: Tensor) -> Tensor:
+    """``net.values(rows)``: the function :class:`CompiledValues` compiles."""
+    return net.values(rows)
+
+
+class CompiledValues:
+    """:meth:`AgentQNetwork.values <pamerge.nn.AgentQNetwork.values>` through ``torch.compile``: each
+    encoder's forward and backward as a few generated kernels instead of dozens of small operations.
+
+    The row count is marked dynamic, so one graph serves every batch (no recompiling as the number of
+    alive agents changes); torch builds one graph for the online network (with its backward) and one for
+    the no-gradient calls. Where compiling fails or is unavailable it warns once and calls ``net.values``.
+    The mixers stay eager: matrix products, which compiling does not speed up.
+    """
+
+    def __init__(self) -> None:
+        self.compiled: Any = None
+        self.failed = False
+
+    def __call__(self, net: AgentQNetwork, rows: Tensor) -> Tensor:
+        """``net.values(rows)`` (``(M, O) -> (M, A)``), compiled."""
+        if self.failed:
+            return net.values(rows)
+        try:
+            if self.compiled is None:
+                self.compiled = torch.compile(_network_values)
+            torch._dynamo.mark_dynamic(rows, 0)
+            return self.compiled(net, rows)
+        except Exception as err:
+            self.fall_back(err)
+            return net.values(rows)
+
+    def fall_back(self, err: BaseException) -> None:
+        """Run eagerly from now on, saying why once."""
+        self.failed = True
+        reason = (str(err).strip().splitlines() or [""])[0][:200]
+        warnings.warn(
+            f"torch.compile failed ({type(err).__name__}: {reason}); the update runs eagerly",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
 class QMixLearner:
     """Online and target utility networks + mixers, the AdamW optimiser, and one update step."""
 
@@ -145,11 +235,13 @@ class QMixLearner:
         self.target_agent = copy.deepcopy(self.agent).requires_grad_(False)
         self.target_mixer = copy.deepcopy(self.mixer).requires_grad_(False)
         self.params = [*self.agent.parameters(), *self.mixer.parameters()]
-        # foreach: AdamW's multi-tensor step, the same arithmetic as the per-parameter loop (bit for bit, checked
-        # in tests/test_qmix.py) in fewer, larger ops; torch picks it by default on GPUs only.
+        # fused: AdamW's one-pass kernel, the per-parameter loop's arithmetic (equal up to float rounding,
+        # checked in tests/test_qmix.py) in one pass over all parameters instead of one op per tensor and step.
         self.optimizer = torch.optim.AdamW(
-            self.params, lr=train.lr, weight_decay=train.weight_decay, foreach=True
+            self.params, lr=train.lr, weight_decay=train.weight_decay, fused=True
         )
+        # How the utility networks are evaluated in the loss: compiled (TrainConfig.compile) or eagerly.
+        self._values: Any = CompiledValues() if train.compile else _network_values
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``), through
@@ -166,28 +258,28 @@ class QMixLearner:
         self.target_agent.load_state_dict(self.agent.state_dict())
         self.target_mixer.load_state_dict(self.mixer.state_dict())
 
-    @staticmethod
-    def _agent_q(net: AgentQNetwork, obs: Tensor, alive: Tensor) -> Tensor:
-        """``(B, N, A)`` values, computed for alive agents only (absent slots are 0 and masked later)."""
-        q = obs.new_zeros((*obs.shape[:-1], net.n_actions))  # (B, N, A)
-        q[alive] = net(obs[alive])  # (alive, O) -> (alive, A)
-        return q
-
-    def loss(self, batch: Batch, reward_scale: float = 1.0) -> Tensor:
-        """The QMIX loss on ``batch`` (differentiable w.r.t. the online networks)."""
-        b, n, _ = batch.obs.shape
+    def reference_loss(self, batch: Batch, reward_scale: float = 1.0) -> Tensor:
+        """The QMIX loss on ``batch`` written plainly, the definition :meth:`loss` is checked against
+        (``tests/test_qmix.py``): every network through its ``forward`` on the ``(B, N)`` slots, absent
+        slots' values set to 0 and masked in the mixers. The same number as :meth:`loss` up to float
+        rounding, several times slower."""
+        b = batch.obs.shape[0]
         obs, next_obs = torch.from_numpy(batch.obs), torch.from_numpy(batch.next_obs)  # (B, N, O)
-        alive, next_alive = (
-            torch.from_numpy(batch.alive),
-            torch.from_numpy(batch.next_alive),
-        )  # (B, N)
+        alive = torch.from_numpy(batch.alive)  # (B, N)
+        next_alive = torch.from_numpy(batch.next_alive)  # (B, N)
         actions = torch.from_numpy(batch.actions).clamp(min=0)  # (B, N)
-        q = chosen_q(self._agent_q(self.agent, obs, alive), actions)  # (B, N)
+
+        def agent_q(net: AgentQNetwork, x: Tensor, mask: Tensor) -> Tensor:
+            q = x.new_zeros((*x.shape[:-1], net.n_actions))  # (B, N, A), 0 where absent
+            q[mask] = net(x[mask])  # (alive, O) -> (alive, A)
+            return q
+
+        q = chosen_q(agent_q(self.agent, obs, alive), actions)  # (B, N)
         q_tot = self.mixer(q, obs.reshape(b, -1), alive)  # (B,)
         with torch.no_grad():
-            q_next_t = self._agent_q(self.target_agent, next_obs, next_alive)  # (B, N, A)
+            q_next_t = agent_q(self.target_agent, next_obs, next_alive)  # (B, N, A)
             q_next_o = (
-                self._agent_q(self.agent, next_obs, next_alive) if self.train_cfg.double_q else None
+                agent_q(self.agent, next_obs, next_alive) if self.train_cfg.double_q else None
             )
             next_tot = self.target_mixer(
                 greedy_q(q_next_t, q_next_o), next_obs.reshape(b, -1), next_alive
@@ -200,13 +292,64 @@ class QMixLearner:
             )
         return qmix_loss(q_tot, y)
 
+    def loss(self, batch: Batch, reward_scale: float = 1.0) -> Tensor:
+        """The QMIX loss on ``batch`` (differentiable w.r.t. the online networks).
+
+        The utility networks see the alive agents' rows only (``M`` of the ``B N`` slots, gathered once
+        per batch) through :meth:`AgentQNetwork.values <pamerge.nn.AgentQNetwork.values>`; an absent
+        slot gets ``Q_i = 0``, so it adds nothing to ``Q_tot`` nor to the max over next actions. Equal
+        to :meth:`reference_loss` up to float rounding.
+        """
+        return self._loss(*_loss_inputs(batch, reward_scale))
+
+    def _loss(
+        self,
+        rows: Tensor,
+        actions: Tensor,
+        slots: Tensor,
+        next_rows: Tensor,
+        next_slots: Tensor,
+        state: Tensor,
+        next_state: Tensor,
+        reward: Tensor,
+        done: Tensor,
+    ) -> Tensor:
+        """:meth:`loss` on tensors (see :func:`_loss_inputs`)."""
+        b, n = state.shape[0], self.mixer.n_agents
+
+        def slot_values(values: Tensor, where: Tensor) -> Tensor:
+            """Per-row values ``(M,)`` into their slots ``(B, N)``, 0 elsewhere (slot ``B N`` is spare)."""
+            return state.new_zeros(b * n + 1).index_put((where,), values)[: b * n].view(b, n)
+
+        q = slot_values(chosen_q(self._values(self.agent, rows), actions), slots)  # (B, N)
+        q_tot = self.mixer(q, state)  # (B,); absent agents are 0 already, so no mask
+        with torch.no_grad():
+            q_next_t = self._values(self.target_agent, next_rows)  # (M', A)
+            q_next_o = self._values(self.agent, next_rows) if self.train_cfg.double_q else None
+            next_q = slot_values(greedy_q(q_next_t, q_next_o), next_slots)  # (B, N)
+            y = td_target(reward, done, self.target_mixer(next_q, next_state), self.train_cfg.gamma)
+        return qmix_loss(q_tot, y)
+
     def update(self, batch: Batch, reward_scale: float = 1.0) -> float:
         """One AdamW step on ``batch``; returns the loss (NaN is returned, not raised)."""
-        loss = self.loss(batch, reward_scale)
+        inputs = _loss_inputs(batch, reward_scale)
+        if not isinstance(self._values, CompiledValues) or self._values.failed:
+            return self._step(self._loss(*inputs))
+        try:  # a compiled backward is built at its first call, so compiling can fail here too
+            return self._step(self._loss(*inputs))
+        except Exception as err:
+            self._values.fall_back(err)
+            return self._step(self._loss(*inputs))
+
+    def _step(self, loss: Tensor) -> float:
+        """Backpropagate ``loss``, clip, and step the optimiser; returns the loss."""
         if not torch.isfinite(loss):
             return float("nan")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        for p in self.params:  # K's biases: a softmax ignores them, so their gradient is exactly 0
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
         if self.train_cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.params, self.train_cfg.grad_clip)
         self.optimizer.step()

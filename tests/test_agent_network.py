@@ -142,3 +142,41 @@ def test_decide_gives_the_forwards_numbers_bit_for_bit_and_follows_weight_update
         with torch.no_grad():  # a weight update in place (as load_state_dict does)
             for p in net.parameters():
                 p.add_(0.01 * torch.randn_like(p))
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(),
+        dict(history_features="relative"),
+        dict(history_norm="window"),
+        dict(history_norm="window", positional_encoding=True),
+    ],
+)
+@pytest.mark.parametrize("attention", [True, False])
+def test_values_are_the_forwards_and_leave_the_attention_weights(
+    options: dict, attention: bool
+) -> None:
+    net = AgentQNetwork(
+        ModelConfig(d_model=16, n_heads=2, ffn_hidden=16, q_hidden=16, **options),
+        window=WINDOW,
+        attention=attention,
+    )
+    obs = _obs(6, 3)  # (B, N, obs_dim)
+    obs[0, 0] = 0.0  # an absent slot
+    obs[1, 2, 4 : 4 + 40] = 0.0  # no front vehicle
+    obs[2, 1, 4 + 40 :] = 0.0  # no opposite vehicle
+    ref = net(obs)
+    before = net.last_attention
+    fast = net.values(obs)
+    assert fast.shape == (6, 3, 9) and net.last_attention is before
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    params = [p for p in net.parameters()]
+    g_ref = torch.autograd.grad(ref.square().sum(), params, allow_unused=True)
+    g_fast = torch.autograd.grad(fast.square().sum(), params, allow_unused=True)
+    scale = max(g.abs().max().item() for g in g_ref if g is not None)
+    for a, b in zip(g_ref, g_fast):
+        torch.testing.assert_close(
+            b if b is not None else torch.zeros_like(a), a, rtol=1e-4, atol=1e-5 * scale
+        )
+    assert net.values(_obs(4)).shape == (4, 9)

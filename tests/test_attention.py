@@ -125,3 +125,60 @@ def test_softmax_last_matches_torch_and_is_stable() -> None:
     torch.testing.assert_close(softmax_last(x), torch.softmax(x, -1))
     big = torch.tensor([[1e4, 1e4 - 1.0, -1e4]])
     torch.testing.assert_close(softmax_last(big), torch.softmax(big, -1))
+
+
+def _perturbed(enc: PartialAttentionEncoder) -> PartialAttentionEncoder:
+    """``enc`` with every parameter moved off its initial value (biases and norms included)."""
+    with torch.no_grad():
+        for p in enc.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return enc
+
+
+def _histories(b: int = 40) -> torch.Tensor:
+    """``(B, 10, 4)`` scaled histories with the cases the env produces: absent and partly absent rows."""
+    hist = torch.randn(b, 10, 4) * torch.tensor([4.0, 0.5, 1.5, 0.5])
+    hist[:3] = 0.0  # no vehicle at all
+    hist[3:8, :6] = 0.0  # a vehicle that appeared 4 steps ago
+    hist[8:10, :, 1] = 0.3  # a feature constant over the window
+    return hist
+
+
+@pytest.mark.parametrize("positional_encoding", [False, True])
+@pytest.mark.parametrize("history_norm", ["row", "window"])
+@pytest.mark.parametrize("attention", [True, False])
+def test_encode_is_forward_without_the_weights_and_has_its_gradients(
+    attention: bool, history_norm: str, positional_encoding: bool
+) -> None:
+    enc = _perturbed(
+        PartialAttentionEncoder(
+            9,
+            16,
+            4,
+            24,
+            attention,
+            history_norm=history_norm,
+            positional_encoding=positional_encoding,
+        )
+    )
+    hist = _histories()
+    ref = enc(hist)[0]
+    fast = enc.encode(hist)
+    assert fast.shape == (40, 16)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+    params = list(enc.parameters())
+    weights = torch.randn(40, 16)  # a loss that weighs every output differently
+    g_ref = torch.autograd.grad((ref * weights).sum(), params, allow_unused=True)
+    g_fast = torch.autograd.grad((fast * weights).sum(), params, allow_unused=True)
+    scale = max(g.abs().max().item() for g in g_ref if g is not None)
+    for (name, _), a, b in zip(enc.named_parameters(), g_ref, g_fast):
+        if b is None:  # dropped from the fast path: K's bias, which a softmax over the keys ignores
+            assert name == "mha.k_proj.bias" and a.abs().max() <= 1e-5 * scale, name
+        else:
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5 * scale, msg=name)
+
+
+def test_encode_rejects_wrong_window() -> None:
+    enc = PartialAttentionEncoder(window=4, d_model=16, n_heads=2, ffn_hidden=32)
+    with pytest.raises(ValueError, match=r"\(B, 5, 4\)"):
+        enc.encode(torch.randn(2, 10, 4))

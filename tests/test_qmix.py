@@ -1,12 +1,15 @@
 """QMIX learning maths: targets, loss, schedules, masks -- checked against hand-computed values."""
 
+import csv
 import dataclasses
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from pamerge.config import PRESETS, ModelConfig, ScenarioConfig, TrainConfig
+from pamerge.config import PRESETS, ModelConfig, Preset, ScenarioConfig, TrainConfig
 from pamerge.qmix import (
     QMixLearner,
     chosen_q,
@@ -68,13 +71,13 @@ def test_epsilon_greedy_masks_absent_agents():
     assert set(random_acts[:, 0]) == {0, 1} and set(random_acts[:, 1]) == {-1}
 
 
-def _learner(seed: int = 0) -> QMixLearner:
+def _learner(seed: int = 0, **train) -> QMixLearner:
     torch.manual_seed(seed)
     sc = ScenarioConfig(n_vehicles=3, window=2)
     model = ModelConfig(
         d_model=8, n_heads=2, ffn_hidden=8, q_hidden=8, mixer_embed=4, hypernet_hidden=8
     )
-    return QMixLearner(sc, model, TrainConfig(batch_size=4, lr=1e-3), attention=True)
+    return QMixLearner(sc, model, TrainConfig(batch_size=4, lr=1e-3, **train), attention=True)
 
 
 def _batch(learner: QMixLearner, seed: int = 0) -> Batch:
@@ -139,16 +142,84 @@ def test_update_lowers_the_loss_and_targets_follow_on_copy():
     assert torch.equal(learner.agent.q_head[0].weight, learner.target_agent.q_head[0].weight)
 
 
-def test_multi_tensor_adamw_step_is_the_per_parameter_loop_bit_for_bit():
-    # QMixLearner uses AdamW(foreach=True) for speed; it must give the per-parameter loop's numbers exactly,
-    # or every run's seed would mean another run than before.
+def test_fused_adamw_step_is_the_per_parameter_loop():
+    # QMixLearner uses AdamW(fused=True), one pass over all parameters; its arithmetic is the loop's.
     fast, loop = _learner(), _learner()
     loop.optimizer = torch.optim.AdamW(loop.params, lr=1e-3, weight_decay=0.01, foreach=False)
-    assert fast.optimizer.defaults["foreach"] is True
+    assert fast.optimizer.defaults["fused"] is True
     for seed in range(12):
         batch = _batch(fast, seed)
-        assert fast.update(batch) == loop.update(batch)
-    assert all(torch.equal(a, b) for a, b in zip(fast.params, loop.params))
+        assert fast.update(batch) == pytest.approx(loop.update(batch), rel=1e-5)
+    for a, b in zip(fast.params, loop.params):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def _random_batch(learner: QMixLearner, b: int, seed: int) -> Batch:
+    """A batch of ``b`` random transitions with what real ones have: agents absent before, after or on
+    both sides of the step, whole samples with nobody in the network, and episode ends."""
+    rng = np.random.default_rng(seed)
+    n, o = learner.scenario.n_vehicles, learner.scenario.obs_dim
+    alive = rng.random((b, n)) < 0.5
+    next_alive = alive & (rng.random((b, n)) < 0.8)  # some leave
+    next_alive |= rng.random((b, n)) < 0.1  # some arrive
+    alive[0], next_alive[1] = False, False  # an empty road before / after the step
+    obs = rng.normal(size=(b, n, o)).astype(np.float32) * 30
+    next_obs = rng.normal(size=(b, n, o)).astype(np.float32) * 30
+    obs[~alive], next_obs[~next_alive] = 0.0, 0.0  # absent slots are all-zero rows
+    return Batch(
+        obs=obs,
+        actions=np.where(alive, rng.integers(0, 9, (b, n)), 0),
+        alive=alive,
+        reward=rng.normal(size=b).astype(np.float32) * 10,
+        done=(rng.random(b) < 0.2).astype(np.float32),
+        next_obs=next_obs,
+        next_alive=next_alive,
+    )
+
+
+def _gradients(learner: QMixLearner, loss: torch.Tensor) -> list[torch.Tensor]:
+    grads = torch.autograd.grad(loss, learner.params, allow_unused=True)
+    return [g if g is not None else torch.zeros_like(p) for g, p in zip(grads, learner.params)]
+
+
+@pytest.mark.parametrize("double_q", [False, True])
+@pytest.mark.parametrize("attention", [True, False])
+def test_loss_and_gradients_equal_the_reference_path(attention: bool, double_q: bool):
+    torch.manual_seed(0)
+    sc = ScenarioConfig(n_vehicles=5, window=4)
+    model = ModelConfig(
+        d_model=16, n_heads=4, ffn_hidden=16, q_hidden=16, mixer_embed=8, hypernet_hidden=16
+    )
+    tc = TrainConfig(batch_size=32, lr=1e-3, double_q=double_q)
+    learner = QMixLearner(sc, model, tc, attention=attention)
+    for seed in range(3):  # weights away from their initial values, the target a step behind
+        learner.update(_random_batch(learner, 32, 100 + seed), 0.1)
+        if seed == 1:
+            learner.update_target()
+    for seed in range(4):
+        batch = _random_batch(learner, 32, seed)
+        fast, ref = learner.loss(batch, 0.1), learner.reference_loss(batch, 0.1)
+        assert fast.item() == pytest.approx(ref.item(), rel=1e-6, abs=1e-7)
+        g_fast, g_ref = _gradients(learner, fast), _gradients(learner, ref)
+        scale = max(g.abs().max().item() for g in g_ref)
+        for a, b in zip(g_fast, g_ref):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_loss_with_nobody_alive_on_either_side_is_the_mixers_alone():
+    learner = _learner()
+    batch = _batch(learner)
+    empty = dataclasses.replace(
+        batch, alive=np.zeros_like(batch.alive), next_alive=np.zeros_like(batch.next_alive)
+    )
+    b = batch.obs.shape[0]
+    zeros = torch.zeros(b, learner.scenario.n_vehicles)
+    with torch.no_grad():
+        q_tot = learner.mixer(zeros, torch.from_numpy(batch.obs).reshape(b, -1))
+        next_tot = learner.target_mixer(zeros, torch.from_numpy(batch.next_obs).reshape(b, -1))
+    y = td_target(torch.from_numpy(batch.reward), torch.from_numpy(batch.done), next_tot, 0.99)
+    assert learner.loss(empty).item() == pytest.approx(qmix_loss(q_tot, y).item(), rel=1e-6)
+    assert np.isfinite(learner.update(empty))
 
 
 def test_state_dict_round_trip_and_mismatch_error():
@@ -181,3 +252,68 @@ def test_learning_rate_schedule_is_linear_and_constant_by_default():
     assert learning_rate(10, cfg, episodes=21) == pytest.approx(0.55e-3)  # --episodes overrides
     with pytest.raises(ValueError, match="lr_decay_to"):
         TrainConfig(lr_decay_to=0.0)
+
+
+def test_compile_that_fails_warns_once_and_runs_eagerly(monkeypatch):
+    def broken(fn, *args, **kwargs):
+        def call(*a, **k):
+            raise RuntimeError("no C++ compiler found\nmore detail")
+
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken)
+    eager, compiled = _learner(), _learner(compile=True)
+    with pytest.warns(
+        RuntimeWarning, match=r"torch.compile failed \(RuntimeError: no C\+\+ compiler"
+    ):
+        first = compiled.update(_batch(compiled, 0))
+    assert first == eager.update(_batch(eager, 0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second warning
+        for seed in range(1, 4):
+            assert compiled.update(_batch(compiled, seed)) == eager.update(_batch(eager, seed))
+
+
+def _metrics(run: Path) -> list[dict]:
+    with open(run / "metrics.csv", newline="") as fh:
+        return [
+            {k: v for k, v in r.items() if k not in ("wall_time", "seconds")}
+            for r in csv.DictReader(fh)
+        ]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+@pytest.mark.parametrize("parallel", [False, True], ids=["sequential", "parallel"])
+def test_the_same_seed_gives_the_same_run(tmp_path, parallel: bool, compiled: bool):
+    from pamerge.train import train
+
+    tiny = PRESETS["tiny"]
+    preset = Preset(
+        name="test",
+        scenario=ScenarioConfig(n_vehicles=3, depart_max=4.0, max_steps=80),
+        model=tiny.model,
+        train=dataclasses.replace(
+            tiny.train,
+            batch_size=16,
+            learning_starts=16,
+            update_every=2,
+            validate_every=2,
+            compile=compiled,
+        ),
+    )
+    runs = [
+        train(
+            preset,
+            "pa-qmix",
+            5,
+            tmp_path / f"run{i}",
+            episodes=3,
+            progress=False,
+            parallel=parallel,
+        )
+        for i in range(2)
+    ]
+    first, second = _metrics(runs[0]), _metrics(runs[1])
+    assert len(first) == 3 and any(float(r["loss"]) > 0 for r in first)
+    assert first == second

@@ -179,6 +179,23 @@ class AgentQNetwork(nn.Module):
         """Action values ``(..., obs_dim) -> (..., n_actions)``, e.g. ``(B, N, 84) -> (B, N, 9)``."""
         return self.q_head(self.embed(obs))
 
+    def values(self, obs: Tensor) -> Tensor:
+        """:meth:`forward`'s action values ``(..., obs_dim) -> (..., n_actions)`` for learning: each encoder
+        through :meth:`PartialAttentionEncoder.encode <pamerge.nn.PartialAttentionEncoder.encode>`
+        (the same function in far fewer and smaller operations, no attention weights), so equal to
+        :meth:`forward` up to float rounding. Leaves :attr:`last_attention` as it was."""
+        lead = obs.shape[:-1]
+        own, front, opposite = split_information_state(
+            self.scale(obs), self.window
+        )  # (..., F), 2x (..., T, F)
+        if self.history_features == "relative":
+            front, opposite = relative_histories(own, front), relative_histories(own, opposite)
+        t = self.window + 1
+        e_f = self.front.encode(front.reshape(-1, t, N_FEATURES))  # (B', D)
+        e_o = self.opposite.encode(opposite.reshape(-1, t, N_FEATURES))  # (B', D)
+        s_prime = torch.cat([own.reshape(-1, N_FEATURES), e_f, e_o], dim=-1)  # (B', 4 + 2D)
+        return self.q_head(s_prime).reshape(*lead, self.n_actions)  # (..., A)
+
     @torch.inference_mode()
     def decide(self, obs: Tensor) -> Tensor:
         """:meth:`forward` for acting (no gradient), the same numbers bit for bit, faster (no Python per op).

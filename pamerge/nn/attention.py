@@ -329,3 +329,71 @@ class PartialAttentionEncoder(nn.Module):
             z, attn = self.mha(x)  # (B, T, D), (B, H, T, T)
         e = torch.einsum("btd,t->bd", z, self.alpha)  # E = Z^T alpha: (B, D)
         return self.output_norm(e + self.ffn(e)), attn  # (B, D)
+
+    def encode(self, hist: Tensor) -> Tensor:
+        """``E'`` of :meth:`forward`, ``(B, T, 4) -> (B, D)``, without the attention weights and in far
+        fewer and smaller operations: what learning differentiates. The same function as
+        ``forward(hist)[0]``, equal to it up to float rounding (``tests/test_attention.py``).
+
+        Three identities make it cheaper; none changes what is computed:
+
+        * the pooling ``E = Z^T alpha`` is linear, so it is done before ``W_O`` (``sum alpha = 1`` carries
+          the bias through) and, for ``Z = A V``, before ``V``: ``E = (alpha^T A) V`` needs one weighted
+          row of ``V`` per head (``beta_h = alpha^T A_h``, a distribution over the key steps), not ``T``;
+        * the tokens are one affine map of the 4 numbers of each row, ``X = R W_e^T + c`` (``R`` the
+          normalised rows, ``c`` the embedding's bias plus, with ``history_norm="window"``, the
+          embedded window statistics), so every projection of them is affine in ``R`` too. With
+          ``A_q,h = W_Q^h W_e`` (``d x 4``) and so on, ``Q``, ``K`` and ``V`` are never formed: the
+          scores of head ``h`` are ``(R_i G_h + g_h) . R_j / sqrt(d)`` with the ``4 x 4`` matrix
+          ``G_h = A_q,h^T A_k,h``, and ``E = sum_h (beta_h R) (W_O^h A_v,h)^T + const``;
+        * a softmax does not change when a constant is added to its whole row, so the score terms that
+          depend on the query step alone (``K``'s bias among them) are left out.
+
+        Without attention (VQMIX, ``Z = X``) the rows are pooled before the embedding. With the positional
+        encoding the tokens are no longer one affine map of the rows; this then returns
+        ``forward(hist)[0]``.
+        """
+        if self.mha is not None and self.position is not None:
+            return self.forward(hist)[0]
+        t = self.window + 1
+        if hist.ndim != 3 or hist.shape[1:] != (t, N_FEATURES):
+            raise ValueError(f"hist must be (B, {t}, {N_FEATURES}); got {tuple(hist.shape)}")
+        b = hist.shape[0]
+        if self.input_norm is not None:
+            rows = self.input_norm(hist)  # R: (B, T, F)
+            offset = self.embed.bias  # c: (D,)
+        else:
+            assert self.window_stats is not None
+            rows, stats = window_normalise(hist)  # (B, T, F), (B, 2F)
+            offset = self.embed.bias + self.window_stats(stats)  # c: (B, D)
+        w_e = self.embed.weight  # W_e: (D, F)
+        if self.mha is None:  # E = alpha^T X = (alpha^T R) W_e^T + c (+ alpha^T P)
+            pooled = torch.einsum("btf,t->bf", rows, self.alpha)  # (B, F)
+            e = pooled @ w_e.T + offset  # (B, D)
+            if self.position is not None:
+                e = e + self.alpha @ self.position  # (B, D) + (D,)
+            return self.output_norm(e + self.ffn(e))
+        mha = self.mha
+        h, d, f = mha.n_heads, mha.head_dim, N_FEATURES
+        a_q = (mha.q_proj.weight @ w_e).view(h, d, f)  # A_q,h: (H, d, F)
+        a_k = (mha.k_proj.weight @ w_e).view(h, d, f)  # A_k,h: (H, d, F)
+        a_v = (mha.v_proj.weight @ w_e).view(h, d, f)  # A_v,h: (H, d, F)
+        c_q = nn.functional.linear(offset, mha.q_proj.weight, mha.q_proj.bias)  # (D,) or (B, D)
+        c_q = c_q.view(-1, h, d)  # Q's constant part, per head: (1|B, H, d)
+        c_v = nn.functional.linear(offset, mha.v_proj.weight, mha.v_proj.bias)  # (D,) or (B, D)
+        scale = 1.0 / math.sqrt(d)
+        g_mat = torch.einsum("hdf,hdg->fhg", a_q, a_k) * scale  # G_h / sqrt(d): (F, H, F)
+        g_vec = torch.einsum("bhd,hdg->bhg", c_q, a_k) * scale  # g_h / sqrt(d): (1|B, H, F)
+        p = (rows @ g_mat.reshape(f, h * f)).view(b, t, h, f)  # R_i G_h: (B, T, H, F)
+        p = p + g_vec[:, None]  # R_i G_h + g_h: (B, T, H, F)
+        p = p.transpose(1, 2).reshape(b, h * t, f)  # (B, H T_i, F): head, then query step
+        # Key step first, query step last: the score product, the softmax over the keys and the pooling
+        # over the queries then each run along long contiguous rows, not many rows of T = w + 1 values.
+        scores = rows @ p.transpose(1, 2)  # (B, T_j, H T_i)
+        a = torch.softmax(scores, dim=1)  # A: (B, T_j, H T_i), sums to 1 over the key steps T_j
+        beta = a.view(b, t, h, t) @ self.alpha  # alpha^T A_h: (B, T_j, H)
+        u = beta.transpose(1, 2) @ rows  # beta_h R: (B, H, F)
+        w_o = mha.out_proj.weight  # (D, D), input columns grouped by head
+        w_vo = torch.einsum("ehd,hdf->hfe", w_o.view(-1, h, d), a_v).reshape(h * f, -1)  # (H F, D)
+        e = u.reshape(b, h * f) @ w_vo + nn.functional.linear(c_v, w_o, mha.out_proj.bias)  # (B, D)
+        return self.output_norm(e + self.ffn(e))  # (B, D)
