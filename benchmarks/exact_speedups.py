@@ -4,7 +4,8 @@ checked to give the same numbers bit for bit.
 * **acting**: one decision of ``N`` agents, ``AgentQNetwork.forward`` (eager, under ``no_grad``) against
   ``AgentQNetwork.decide`` (a TorchScript trace of the same network, run under ``inference_mode``);
 * **AdamW step**: ``QMixLearner.update`` with the per-parameter-loop AdamW against the multi-tensor
-  (``foreach=True``) AdamW pamerge uses, on the same mini-batches of real transitions.
+  (``foreach=True``) AdamW, on the same mini-batches of real transitions (pamerge now uses the fused
+  AdamW, which is not bit-identical; ``benchmarks/update_speed.py`` times the whole update).
 
 Timings are CPU seconds of this process (``time.process_time``), so other load on the machine matters
 less; the loops alternate (A, B, A, B, ...) and the table keeps each one's fastest round.
@@ -15,6 +16,7 @@ less; the loops alternate (A, B, A, B, ...) and the table keeps each one's faste
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -44,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     p = get_preset(a.preset)
-    sc, tc = p.scenario, p.train
+    sc, tc = p.scenario, dataclasses.replace(p.train, compile=False)  # exact speed-ups: eager only
 
     # Real information states and transitions: random-policy episodes on SUMO.
     replay = ReplayBuffer(50_000, sc.n_vehicles, sc.window, sc.n_actions)

@@ -25,6 +25,8 @@ BENCHMARKS = {
     "training": "training_throughput.py",
     "exact": "exact_speedups.py",
     "record": "record_overhead.py",
+    "update": "update_speed.py",
+    "torchrl": "torchrl_throughput.py",
 }
 """``pamerge bench`` names and their scripts in ``benchmarks/``."""
 
