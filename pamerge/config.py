@@ -634,10 +634,13 @@ PRESETS: dict[str, Preset] = {
     # The paper: Tables I-III as they are, and three choices the paper leaves open, set for 2 cores:
     # rewards x0.01 in the loss and double-Q targets (the small preset's stabilisers); one update of 256
     # per 32 env steps, DQN's replay ratio of 8 samples per transition; validation every 20 episodes.
-    # The README's "Presets" says why, with the measurements.
+    # The README's "Presets" says why, with the measurements. The update is compiled (TrainConfig.compile):
+    # its ~30 000 updates repay the compile time, which the small preset's ~6 000 do not ("Performance").
     "paper": Preset(
         name="paper",
-        train=TrainConfig(update_every=32, reward_scale=0.01, double_q=True, validate_every=20),
+        train=TrainConfig(
+            update_every=32, reward_scale=0.01, double_q=True, validate_every=20, compile=True
+        ),
     ),
 }
 
