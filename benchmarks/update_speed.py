@@ -110,9 +110,10 @@ def replay_batches(
     rng = np.random.default_rng(0)
     actor = None
     if replay == "trained":
-        learner = QMixLearner(sc, preset.model, tc, attention=get_algorithm(algo).attention)
-        # The network is per agent, so the small preset's policy drives the paper scenario too.
-        learner.agent.load_state_dict(load_policy(run_dirs(algo)[3] / "best.pt").agent.state_dict())
+        # The network is per agent, so the small preset's policy drives any scenario of its window.
+        policy = load_policy(run_dirs(algo)[3] / "best.pt")
+        learner = QMixLearner(sc, policy.preset.model, tc, attention=policy.agent.attention)
+        learner.agent.load_state_dict(policy.agent.state_dict())
         actor = EpsilonGreedyActor(learner, rng, 0.05)
     env = MergeEnv(sc, preset.reward, seed=0)
     try:
