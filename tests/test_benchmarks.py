@@ -39,8 +39,13 @@ def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
         "validation (greedy episodes)",
         "projected wall time, 80 episodes (min)",
         "projected wall time, --parallel (min)",
+        "gradient updates/s (incl. sampling), previous",
+        "gradient updates/s (incl. sampling), current",
+        "s/episode previous",
     ):
         assert part in out, part
+    side_by_side = out[out.index("side by side") :]
+    assert "\nsmall   sequential" in side_by_side and "\nsmall   --parallel" in side_by_side
 
 
 def test_training_benchmark_refuses_a_policy_of_another_algorithm(capsys):
