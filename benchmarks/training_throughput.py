@@ -172,8 +172,8 @@ def time_updates(
 ) -> tuple[dict[str, float], float, float]:
     """CPU seconds per update of each of :data:`LEARNERS` (best of ``rounds`` alternating rounds of
     ``updates`` mini-batches, the same batches and initial weights for both), CPU seconds per replay
-    sample, and the current learner's compile time (0 unless the preset compiles: the wall seconds of
-    its first update, which compiles the forward and the backward)."""
+    sample, and the current learner's compile time (0 unless the preset compiles: the CPU seconds, the
+    compiler's subprocesses included, of its first update, which compiles the forward and the backward)."""
     sc, tc = preset.scenario, preset.train
     attention = get_algorithm(algo).attention
     reference = load_benchmark("update").ReferenceLearner
@@ -195,10 +195,10 @@ def time_updates(
         name,
         learner,
     ) in learners.items():  # warm-up; compiles the current one's update if it compiles
-        wall = time.perf_counter()
+        cpu = _all_cpu_seconds()
         learner.update(batches[0], tc.reward_scale)
         if name == "current" and tc.compile:
-            compile_s = time.perf_counter() - wall
+            compile_s = _all_cpu_seconds() - cpu
     best = dict.fromkeys(learners, np.inf)
     for _ in range(rounds):
         for name, learner in learners.items():
@@ -267,7 +267,7 @@ def _report(
             f"{1 / (p.update_s + p.sample_s):10.2f}   ({1e3 * p.update_s:.1f} ms per update)"
         )
     if cur.compile_s:
-        print(f"{'compiling the current update (s, once)':42s} {cur.compile_s:10.1f}")
+        print(f"{'compiling the current update (CPU s, once)':42s} {cur.compile_s:10.1f}")
     print(
         f"{'mean episode length (steps)':42s} {ep_len:10.0f}   ({len(acting.ep_lengths)} finished "
         f"episodes, max_steps {sc.max_steps})"
