@@ -7,8 +7,9 @@ The numbers of the paper live here and nowhere else:
 * :class:`RewardWeights` -- Table III, the coefficients ``c1 .. c8`` of the 8 reward terms.
 * :class:`ModelConfig` -- sizes of the partial-attention utility network and the QMIX mixer.
 * :class:`TrainConfig` -- Table I (optimiser, batch, gamma, epsilon schedule, replay size, ...).
+* :class:`SafetyConfig` -- the safety shield of :mod:`pamerge.safety` (not in the paper; off by default).
 
-A :class:`Preset` bundles the four; ``PRESETS`` holds ``tiny`` (CI and notebooks), ``small``
+A :class:`Preset` bundles the five; ``PRESETS`` holds ``tiny`` (CI and notebooks), ``small``
 (a laptop in minutes) and ``paper`` (the paper's scale). Every value is checked when the object is
 built: a bad one raises ``ValueError`` naming the field, the value and what is allowed.
 """
@@ -35,6 +36,8 @@ __all__ = [
     "RewardWeights",
     "ModelConfig",
     "TrainConfig",
+    "SafetyConfig",
+    "SHIELD_REPLACEMENTS",
     "Preset",
     "PRESET_SECTIONS",
     "PRESETS",
@@ -56,6 +59,11 @@ COLLISION_CRITERIA: tuple[str, ...] = ("overlap", "mingap")
 
 #: Readings of the paper's waiting term (``RewardWeights.waiting_reading``), see :mod:`pamerge.reward`.
 WAITING_READINGS: tuple[str, ...] = ("per_step", "cumulative")
+
+#: How the shield replaces an unsafe action (``SafetyConfig.replacement``): the safe action of highest
+#: Q-value when the policy exposes its Q-values (else the nearest), or the safe acceleration nearest the
+#: one the policy chose.
+SHIELD_REPLACEMENTS: tuple[str, ...] = ("q", "nearest")
 
 #: Kinematic features per vehicle and time step: (x, y, v, a).
 N_FEATURES = 4
@@ -465,14 +473,55 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """The safety shield (:mod:`pamerge.safety`): which of the actions are safe for each agent, from its own
+    information state. Not in the paper; off by default, so a preset without it drives as before.
+
+    The braking the ego vehicle itself can count on is not a field: it is its strongest braking action,
+    ``-min(ScenarioConfig.accelerations)`` (6 m/s^2 in the paper's action set)."""
+
+    enabled: bool = False
+    """Apply the shield (the run-level switch a run's record keeps; :func:`pamerge.safety.shielded` is the
+    shield itself)."""
+    min_gap: float = 1.0
+    """Bumper gap, m, that must remain to the front vehicle (and to a virtual leader at the merge) at every
+    moment of the assumed worst case; it also absorbs the error of reading distances from (x, y)."""
+    leader_decel: float = 9.0
+    """Hardest braking assumed of any other vehicle, m/s^2: the vehicle types' ``emergency_decel``
+    (:data:`pamerge.sim.AGENT_PARAMS`, :data:`pamerge.sim.IDM_PARAMS`), as hard as any vehicle can brake."""
+    tie_margin: float = 0.1
+    """Merge: of two conflicting vehicles the one passing second is the one that has more room to stay
+    behind the other (:mod:`pamerge.safety`); rooms closer than this, m, count as a tie, which the highway
+    vehicle wins (it passes first)."""
+    replacement: str = "q"
+    """How an unsafe action is replaced: ``"q"`` (the safe action of highest Q-value when the policy exposes
+    its Q-values, else as ``"nearest"``) or ``"nearest"`` (the safe acceleration nearest the chosen one);
+    see :data:`SHIELD_REPLACEMENTS`."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self)
+        if not isinstance(self.enabled, bool):
+            _fail(self, "enabled", self.enabled, "must be True or False")
+        _positive(self, "min_gap", allow_zero=True)
+        _positive(self, "leader_decel")
+        _positive(self, "tie_margin", allow_zero=True)
+        if self.replacement not in SHIELD_REPLACEMENTS:
+            _fail(
+                self, "replacement", self.replacement, f"choose one of {list(SHIELD_REPLACEMENTS)}"
+            )
+
+
+@dataclass(frozen=True)
 class Preset:
-    """A named bundle of the four configs."""
+    """A named bundle of the configs (``safety``: added after the first release; a record without it reads
+    back with the shield off)."""
 
     name: str
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     reward: RewardWeights = field(default_factory=RewardWeights)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (tuples become lists)."""
@@ -480,13 +529,14 @@ class Preset:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Preset:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``, a missing section is its default."""
         parts: dict[str, Any] = {"name": data.get("name", "custom")}
         for key, kind in (
             ("scenario", ScenarioConfig),
             ("reward", RewardWeights),
             ("model", ModelConfig),
             ("train", TrainConfig),
+            ("safety", SafetyConfig),
         ):
             raw = dict(data.get(key, {}))
             known = {f.name for f in dataclasses.fields(kind)}

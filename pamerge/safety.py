@@ -1,0 +1,509 @@
+"""The safety shield: which of the actions are safe for agent i now, from agent i's own information state.
+
+A shield (Alshiekh et al. 2018) removes the actions that could lead to a collision before the policy's
+choice is applied. This one is *decentralised* and *factored* per agent (Elsayed-Aly et al. 2021): agent
+i's safe actions are computed from its own information state S_i(t) only -- its ego row and the newest
+rows of its front and opposite vehicles, exactly as :mod:`pamerge.observation` builds them -- plus the
+road's fixed geometry and time base (:class:`~pamerge.config.ScenarioConfig`). No global state, no
+simulator access: the same function serves execution (:func:`shielded`) and, on stored information
+states, training masks (:meth:`Shield.allowed`).
+
+What it assumes (each one is a place a collision can still come from; the tests check them in SUMO):
+
+* **Response time = one decision step** (``ScenarioConfig.step_length``): the candidate acceleration is
+  held for one step, then the ego can brake.
+* **Kinematics of the env**: over one step the speed changes by ``a dt`` clipped to ``[0, v_max]`` and the
+  position by ``dt (v + v') / 2`` (SUMO's ballistic update, which ``MergeEnv`` feeds with accelerations
+  clipped exactly so).
+* **The braking the ego can count on** is its own strongest braking action, ``b_e = -min(accelerations)``
+  (6 m/s^2), applied step by step as the env applies it (the last step ends at 0 m/s).
+* **Any other vehicle may brake as hard as any vehicle can**: ``SafetyConfig.leader_decel`` (the vehicle
+  types' ``emergency_decel``, 9 m/s^2), from now on, and never reverses.
+* **Every vehicle is an agent running this shield** (``controller="rl"``, the paper's setting): a vehicle
+  told to yield at the merge brakes at ``b_e`` if it must.
+* **Geometry**: positions in S_i are front-bumper coordinates; every vehicle is ``vehicle_length`` long.
+  A vehicle below lane 0 (``y < 0``, before the merge point) is on the merge road and its distance to
+  the merge point is the straight line to ``(merge_position, 0)`` -- the SUMO ramp's driven distance is
+  up to 0.13 m longer, highway-env's native sine-shaped ramp's up to 0.27 m shorter; ``min_gap`` covers
+  both. Everything else drives along +x, ``s = x``. This is the path coordinate ``s`` of
+  :mod:`pamerge.sim`, read from (x, y).
+
+**Car following (RSS, Shalev-Shwartz et al. 2017).** With the bumper gap ``g = s_f - s_i - L`` to the
+front vehicle (speed ``v_f``), an acceleration ``a`` is safe when, after holding ``a`` for one step
+(ego at ``v'``, ``x' = dt (v + v') / 2`` further) while the front vehicle brakes at ``b_l`` from now on,
+
+1. the gap after the step is at least ``min_gap``: ``g + (v_f^2 - v_f'^2) / (2 b_l) - x' >= min_gap``
+   with ``v_f' = max(v_f - b_l dt, 0)``; and
+2. the ego can still stop behind it: ``g + v_f^2 / (2 b_l) - x' - D_e(v') >= min_gap``, ``D_e`` the
+   distance the ego covers braking at ``b_e`` from ``v'`` to a stop.
+
+Under these braking assumptions the gap first grows, then shrinks (never the other way), so its two ends
+are its minimum: the gap stays above ``min_gap`` all the way. The rule is *invariant*: a state that
+satisfies it for some action still has a safe action (``-b_e``) one step later, whatever the front
+vehicle did within its assumed braking. A safe set can only become empty when a vehicle appears in
+front (a merge, an insertion) too close.
+
+**The merge.** Agent i and its opposite vehicle o (both before the merge point, on the two merging
+streams) are projected onto one path coordinate: whichever passes the merge point second must keep the
+car-following rule to the other as a *virtual leader*, as if it were already in front on its lane.
+Who passes first is decided from the two rows alone, so both vehicles decide it alike (i sees o and o
+sees i with the same numbers): it is the order in which the second vehicle has more *room* to stay
+behind the first, the room being the rule's margin for the second vehicle behind the first if it brakes
+now. An order that is already safe (room at least ``min_gap``) is therefore chosen -- the two orders are
+never both safe, as each needs the second vehicle behind the first -- and otherwise the order that
+needs less braking to become safe; rooms within ``tie_margin`` are a tie, which the highway vehicle
+wins. The vehicle told to pass second and not yet able to keep the rule falls back (brakes) until it can.
+
+The time to the merge point is the more obvious criterion, and it fails: a merge-road vehicle that had
+stopped just before the merge point (on highway-env's sine-shaped ramp, already half across lane 0) has
+a long arrival time, so it was told to yield to the lane-0 vehicle behind it, which then drove into it.
+By room, the stopped vehicle stays first and the other keeps braking.
+
+The order needs no memory to be stable (no hysteresis state): once an order is safe the second vehicle
+keeps it safe (the invariance above) and the other order's room stays negative, so it cannot flip;
+while neither is safe the rooms change continuously and the second vehicle's braking widens their
+difference. :class:`ShieldStats` counts the swaps that remain (``merge_flips``).
+
+**Fallback.** When no action is safe, the strongest braking action is the one allowed (:meth:`Shield.allowed`)
+and the case is counted (:class:`ShieldStats`).
+
+**What it cannot see.** S_i holds one opposite vehicle, the one whose distance to the merge point is
+closest to i's. If o's own opposite is another vehicle, o does not know about i: i's decision to go
+first in front of o is then not matched by o yielding (the tests and the README's results count this).
+
+Related shields: MARL_CAVs' priority-based safety supervisor (Chen et al., highway-env) orders the agents
+by lane and distance to the merge end and predicts each action's trajectory on a copy of the whole
+simulation -- centralised, with simulator access; MARL-MASS (Hegde & Bouroche) filters continuous actions
+with control barrier functions. This one is decentralised, for discrete actions, and runs unchanged on
+SUMO and highway-env.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pamerge.config import N_FEATURES, SafetyConfig, ScenarioConfig
+from pamerge.state import SlotState
+
+__all__ = [
+    "Shield",
+    "ShieldCheck",
+    "ShieldStats",
+    "ShieldedPolicy",
+    "shielded",
+    "safe_action_mask",
+    "path_coordinate",
+    "braking_distance",
+    "rss_margin",
+    "GOES_FIRST",
+    "YIELDS",
+    "NO_CONFLICT",
+]
+
+GOES_FIRST = 1
+"""``ShieldCheck.merge_role``: the agent passes the merge point before its opposite vehicle."""
+YIELDS = -1
+"""``ShieldCheck.merge_role``: the agent passes second and keeps the rule to its opposite vehicle."""
+NO_CONFLICT = 0
+"""``ShieldCheck.merge_role``: no opposite vehicle (or the agent is past the merge point)."""
+
+
+def path_coordinate(x: np.ndarray, y: np.ndarray, merge_position: float) -> np.ndarray:
+    """The path coordinate ``s`` (m) of vehicles whose front bumpers are at ``(x, y)``, elementwise.
+
+    Below lane 0 before the merge point (``y < 0``, ``x < merge_position``) a vehicle is on the merge road:
+    ``s = merge_position - |(merge_position, 0) - (x, y)|``; anywhere else ``s = x``. The two agree where
+    the merge road meets lane 0, so ``s`` is continuous through the merge.
+    """
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    ramp = (y < 0.0) & (x < merge_position)
+    return np.where(ramp, merge_position - np.hypot(merge_position - x, y), x)
+
+
+def braking_distance(v: np.ndarray, decel: float, dt: float) -> np.ndarray:
+    """Distance (m) the ego covers braking at ``decel`` (m/s^2) from ``v`` (m/s) to a stop, step by step
+    as the env applies it: full steps of ``-decel``, then one step ending at 0 m/s (``dt v_r / 2`` for the
+    speed ``v_r < decel dt`` left). Elementwise; at most ``decel dt^2 / 8`` more than ``v^2 / (2 decel)``."""
+    v = np.maximum(np.asarray(v, dtype=float), 0.0)
+    full = np.floor(v / (decel * dt))  # whole braking steps
+    rest = v - full * decel * dt  # (..) m/s left for the last step, in [0, decel dt)
+    return (v * v - rest * rest) / (2.0 * decel) + rest * dt / 2.0
+
+
+def rss_margin(
+    gap: np.ndarray,
+    v: np.ndarray,
+    v_lead: np.ndarray,
+    accel: np.ndarray,
+    *,
+    dt: float,
+    v_max: float,
+    ego_decel: float,
+    lead_decel: float,
+) -> np.ndarray:
+    """How much room (m) is left under the car-following rule after holding ``accel`` for one step.
+
+    ``gap`` (m) is the bumper gap now, ``v`` / ``v_lead`` the speeds (m/s) of the ego and its (virtual)
+    leader; all broadcast together. Returns ``min(gap after the step, gap once both have stopped)`` under
+    the worst case of the module docstring (leader braking at ``lead_decel`` from now, ego at ``ego_decel``
+    after the step); the action is safe when this is at least ``SafetyConfig.min_gap``.
+    """
+    v, v_lead = np.asarray(v, dtype=float), np.asarray(v_lead, dtype=float)
+    v1 = np.clip(v + np.asarray(accel, dtype=float) * dt, 0.0, v_max)  # ego speed after the step
+    ego_step = dt * (v + v1) / 2.0  # m, the env's ballistic update with its clipped acceleration
+    lead_v1 = np.maximum(v_lead - lead_decel * dt, 0.0)
+    lead_step = (v_lead * v_lead - lead_v1 * lead_v1) / (2.0 * lead_decel)  # m, worst case
+    after_step = gap + lead_step - ego_step
+    stopped = (
+        gap + v_lead * v_lead / (2.0 * lead_decel) - ego_step - braking_distance(v1, ego_decel, dt)
+    )
+    return np.minimum(after_step, stopped)
+
+
+@dataclass(frozen=True, eq=False)
+class ShieldCheck:
+    """The shield's verdict on a batch of information states; ``...`` is the batch shape, ``A`` the actions."""
+
+    safe: np.ndarray
+    """``(..., A)`` bool: the action satisfies every rule (car following, merge)."""
+    fallback: np.ndarray
+    """``(..., )`` bool: a present agent with no safe action (it gets the strongest braking)."""
+    front_ok: np.ndarray
+    """``(..., )`` bool: some action satisfies the car-following rule alone."""
+    present: np.ndarray
+    """``(..., )`` bool: the row holds a vehicle (a non-zero ego row)."""
+    front_margin: np.ndarray
+    """``(..., A)`` room left to the front vehicle after each action, m (``inf``: none)."""
+    merge_margin: np.ndarray
+    """``(..., A)`` room left to the opposite vehicle as a virtual leader, m (``inf``: no constraint)."""
+    merge_role: np.ndarray
+    """``(..., )`` int: :data:`GOES_FIRST`, :data:`YIELDS` or :data:`NO_CONFLICT`."""
+    s: np.ndarray
+    """``(..., 3)`` path coordinates (m) of the ego, front and opposite vehicles (NaN where absent)."""
+
+
+class Shield:
+    """The rule of the module docstring for one scenario: ``check(obs)``, ``allowed(obs)``.
+
+    ``scenario`` gives the geometry, the time base, the speed cap and the action set; ``safety`` the
+    shield's own parameters (its ``enabled`` flag is for the run-level code: a ``Shield`` always checks).
+    """
+
+    def __init__(self, scenario: ScenarioConfig, safety: SafetyConfig | None = None) -> None:
+        self.scenario = scenario
+        self.safety = safety or SafetyConfig()
+        acc = np.asarray(scenario.accelerations, dtype=float)
+        if acc.min() >= 0:
+            raise ValueError(
+                f"ScenarioConfig.accelerations = {scenario.accelerations!r} has no braking action; "
+                "the shield needs one (its strongest braking is what a vehicle can count on)"
+            )
+        self.accelerations = acc  # (A,) m/s^2
+        self.ego_decel = float(-acc.min())  # m/s^2, the braking the ego can count on
+        self.fallback_action = int(np.argmin(acc))
+        """Index of the strongest braking action, the one allowed when no action is safe."""
+        self.keep_speed_action = int(np.argmin(np.abs(acc)))
+        """Index of the action nearest 0 m/s^2, what the env applies for an agent sending no command."""
+        self._t = scenario.window + 1  # rows per neighbour history
+        self._kw = dict(
+            dt=scenario.step_length,
+            v_max=scenario.v_max,
+            ego_decel=self.ego_decel,
+            lead_decel=self.safety.leader_decel,
+        )
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return len(self.accelerations)
+
+    def rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ego, front and opposite rows ``(x, y, v, a)`` of information states ``obs`` ``(..., D)``:
+        three ``(..., 4)`` arrays (the neighbours' newest rows; zeros where there is none)."""
+        obs = np.asarray(obs, dtype=float)
+        f, t = N_FEATURES, self._t
+        if obs.shape[-1] != f + 2 * f * t:
+            raise ValueError(
+                f"information states of {obs.shape[-1]} numbers do not fit the scenario's window "
+                f"w = {self.scenario.window} ({f + 2 * f * t} numbers)"
+            )
+        ego = obs[..., :f]
+        front = obs[..., f + f * (t - 1) : f + f * t]  # newest row of vec(F_i)
+        opp = obs[..., f + f * t + f * (t - 1) :]  # newest row of vec(O_i)
+        return ego, front, opp
+
+    def check(self, obs: np.ndarray) -> ShieldCheck:
+        """The verdict on ``obs`` ``(..., D)`` (one agent, all N slots, or a replay batch alike)."""
+        cfg, m = self.scenario, self.safety.min_gap
+        ego, front, opp = self.rows(obs)
+        present = np.any(ego != 0.0, axis=-1)
+        has_f = present & np.any(front != 0.0, axis=-1)
+        merge_x = cfg.merge_position
+        s_e = path_coordinate(ego[..., 0], ego[..., 1], merge_x)
+        s_f = path_coordinate(front[..., 0], front[..., 1], merge_x)
+        s_o = path_coordinate(opp[..., 0], opp[..., 1], merge_x)
+        v_e, v_f, v_o = ego[..., 2], front[..., 2], opp[..., 2]
+        acc = self.accelerations  # (A,)
+        L = cfg.vehicle_length
+
+        def margin(gap: np.ndarray, v_lead: np.ndarray, v: np.ndarray, a: Any) -> np.ndarray:
+            return rss_margin(gap, v, v_lead, a, **self._kw)
+
+        # -- car following: (..., A) --------------------------------------------------------------
+        front_margin = np.where(
+            has_f[..., None],
+            margin((s_f - s_e - L)[..., None], v_f[..., None], v_e[..., None], acc),
+            np.inf,
+        )
+        # -- the merge ------------------------------------------------------------------------------
+        conflict = present & np.any(opp != 0.0, axis=-1) & (s_e < merge_x)
+        brake = -self.ego_decel
+        # Room the second vehicle would have behind the first, braking now, for each order (m).
+        ego_first = margin(s_e - s_o - L, v_e, v_o, brake)  # o behind i
+        opp_first = margin(s_o - s_e - L, v_o, v_e, brake)  # i behind o
+        # The highway vehicle is the upper one (the merge road lies below lane 0); equal y: the one ahead in x.
+        ego_highway = (ego[..., 1] > opp[..., 1]) | (
+            (ego[..., 1] == opp[..., 1]) & (ego[..., 0] > opp[..., 0])
+        )
+        tie = np.abs(ego_first - opp_first) <= self.safety.tie_margin
+        ego_first = np.where(tie, ego_highway, ego_first > opp_first)
+        role = np.where(conflict, np.where(ego_first, GOES_FIRST, YIELDS), NO_CONFLICT)
+        yields = role == YIELDS
+        merge_margin = np.where(
+            yields[..., None],
+            margin((s_o - s_e - L)[..., None], v_o[..., None], v_e[..., None], acc),
+            np.inf,
+        )
+        safe = present[..., None] & (front_margin >= m) & (merge_margin >= m)
+        fallback = present & ~safe.any(axis=-1)
+        front_ok = (front_margin >= m).any(axis=-1)
+        nan = np.nan
+        s = np.stack(
+            [
+                np.where(present, s_e, nan),
+                np.where(has_f, s_f, nan),
+                np.where(conflict, s_o, nan),
+            ],
+            axis=-1,
+        )
+        return ShieldCheck(
+            safe, fallback, front_ok, present, front_margin, merge_margin, role.astype(np.int64), s
+        )
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """``(..., A)`` bool: the safe actions, or the strongest braking alone where none is safe (absent
+        rows: every action, so a mask over all slots never leaves a row empty)."""
+        c = self.check(obs)
+        out = c.safe.copy()
+        out[c.fallback] = False
+        out[c.fallback, self.fallback_action] = True
+        out[~c.present] = True
+        return out
+
+
+def safe_action_mask(
+    obs: np.ndarray, scenario: ScenarioConfig, safety: SafetyConfig | None = None
+) -> np.ndarray:
+    """``(..., A)`` bool: the actions the shield allows for information states ``obs`` ``(..., D)`` (the
+    safe ones; the strongest braking alone where none is safe). A pure function: ``Shield(scenario,
+    safety).allowed(obs)``."""
+    return Shield(scenario, safety).allowed(obs)
+
+
+@dataclass
+class ShieldStats:
+    """What the shield did in one episode, counted in agent decisions (one per acting agent per step)."""
+
+    decisions: int = 0
+    """Agent decisions the shield saw."""
+    interventions: int = 0
+    """Decisions it changed (the policy's action was unsafe), fallbacks included."""
+    fallbacks: int = 0
+    """Decisions with no safe action (the strongest braking was applied)."""
+    fallbacks_entry: int = 0
+    """Fallbacks of a vehicle that has had no safe action since its first decision: it entered the
+    network already too close to the vehicle ahead (the simulator's insertion rule is not this one)."""
+    fallbacks_merge: int = 0
+    """Fallbacks where car following alone left a safe action: the merge order emptied the set (the
+    vehicle told to pass second could not yet keep the rule behind the other)."""
+    merge_yields: int = 0
+    """Decisions in which the agent was the one to pass the merge point second."""
+    merge_flips: int = 0
+    """Decisions in which the merge order against the same opposite vehicle swapped since the agent's
+    previous decision (who passes first changed its mind)."""
+    _last_role: dict[int, tuple[int, int]] = field(
+        default_factory=dict, repr=False
+    )  # slot: (opposite, role)
+    _entering: set[int] = field(
+        default_factory=set, repr=False
+    )  # slots with no safe action since entry
+    _seen: set[int] = field(
+        default_factory=set, repr=False
+    )  # slots that have decided in this episode
+
+    @property
+    def intervention_rate(self) -> float:
+        """Share of decisions changed (0 when there were none)."""
+        return self.interventions / self.decisions if self.decisions else 0.0
+
+    def add(
+        self,
+        slots: np.ndarray,
+        changed: np.ndarray,
+        check: ShieldCheck,
+        opposite: np.ndarray | None = None,
+    ) -> None:
+        """Count one step: the acting ``slots`` ``(K,)``, which of their actions were ``changed`` ``(K,)``,
+        the ``check`` of all N slots and, for ``merge_flips``, the ``(N,)`` opposite slots (who each
+        opposite vehicle is; the shield itself does not need it)."""
+        none = check.fallback[slots]
+        self.decisions += len(slots)
+        self.interventions += int(changed.sum())
+        self.fallbacks += int(none.sum())
+        self.fallbacks_merge += int((none & check.front_ok[slots]).sum())
+        self.merge_yields += int((check.merge_role[slots] == YIELDS).sum())
+        for k, i in enumerate(slots.tolist()):
+            if i not in self._seen:
+                self._seen.add(i)
+                if none[k]:
+                    self._entering.add(i)
+            if not none[k]:
+                self._entering.discard(i)
+            elif i in self._entering:
+                self.fallbacks_entry += 1
+            if opposite is not None:
+                role, o = int(check.merge_role[i]), int(opposite[i])
+                before = self._last_role.get(i)
+                if role != NO_CONFLICT and before is not None and before == (o, -role):
+                    self.merge_flips += 1
+                self._last_role[i] = (o, role)
+
+    def as_dict(self) -> dict[str, float]:
+        """The counts and the rate, for an episode row (``shield_`` prefixed keys)."""
+        return {
+            "shield_decisions": self.decisions,
+            "shield_interventions": self.interventions,
+            "shield_fallbacks": self.fallbacks,
+            "shield_fallbacks_entry": self.fallbacks_entry,
+            "shield_fallbacks_merge": self.fallbacks_merge,
+            "shield_merge_yields": self.merge_yields,
+            "shield_merge_flips": self.merge_flips,
+            "shield_intervention_rate": self.intervention_rate,
+        }
+
+
+class ShieldedPolicy:
+    """A policy whose unsafe actions are replaced by safe ones (see :func:`shielded`).
+
+    ``filter(state, wanted, q)`` is the shield step by itself: it takes the ``(N,)`` actions a policy
+    chose (and its ``(N, A)`` Q-values, if any) and returns the applied ones, so a policy whose ``act``
+    returns more than actions wraps the same way. ``last_wanted`` / ``last_applied`` / ``last_fallback``
+    hold the last step's ``(N,)`` arrays (for recordings: which agent, what it wanted, what it got);
+    ``stats`` the running episode's :class:`ShieldStats`.
+    """
+
+    def __init__(
+        self, policy: Any, scenario: ScenarioConfig, safety: SafetyConfig | None = None
+    ) -> None:
+        self.policy = policy
+        self.name = f"{policy.name}+shield"
+        self.controller = policy.controller
+        self.shield = Shield(scenario, safety)
+        self.stats = ShieldStats()
+        self.last_wanted: np.ndarray | None = None
+        self.last_applied: np.ndarray | None = None
+        self.last_fallback: np.ndarray | None = None
+        self.last_check: ShieldCheck | None = None
+        self._last_t = -1
+
+    def scenario(self, cfg: ScenarioConfig) -> ScenarioConfig:
+        """The wrapped policy's scenario (the shield changes actions, not the env)."""
+        return self.policy.scenario(cfg)
+
+    def begin_episode(self) -> None:
+        """Start counting a new episode (also detected by itself: see :meth:`act`)."""
+        self.stats = ShieldStats()
+        self._last_t = -1
+
+    def act(self, state: SlotState) -> np.ndarray | None:
+        """The wrapped policy's actions, each replaced by a safe one where it is unsafe; None (the
+        simulator drives) passes through unchanged.
+
+        A state whose step count is not above the last one's, or whose reward terms are all exactly zero
+        (the state ``reset`` returns), starts a new episode's counts; call :meth:`begin_episode` to be
+        explicit.
+        """
+        if state.t <= self._last_t or not any(state.terms.values()):
+            self.begin_episode()
+        self._last_t = state.t
+        wanted = self.policy.act(state)
+        if wanted is None:
+            return None
+        q = getattr(self.policy, "last_q", None)
+        return self.filter(state, np.asarray(wanted, dtype=np.int64), q)
+
+    def filter(
+        self, state: SlotState, wanted: np.ndarray, q: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``(N,)`` applied actions for the ``(N,)`` wanted ones in ``state`` (``q``: ``(N, A)`` Q-values).
+
+        A safe choice is kept. An unsafe one becomes, under ``SafetyConfig.replacement = "q"`` with
+        Q-values, the safe action of highest Q (the policy's own next preference); otherwise the safe
+        acceleration nearest the wanted one (ties: the lower, more cautious one). With no safe action:
+        the strongest braking. Slots that do not act keep their -1; an acting agent's -1 (keep the speed)
+        stays -1 when keeping the speed is safe.
+        """
+        shield = self.shield
+        check = shield.check(state.obs)  # (N, A) over all slots; absent rows are ignored below
+        out = wanted.copy()
+        idx = np.flatnonzero(state.acting)
+        safe = check.safe[idx]  # (K, A)
+        # An agent sending no command (-1) keeps its speed (the env's rule): check that action.
+        want = np.where(wanted[idx] >= 0, wanted[idx], shield.keep_speed_action)
+        ok = safe[np.arange(len(idx)), want]
+        use_q = shield.safety.replacement == "q" and q is not None
+        if use_q:
+            score = np.where(safe, np.asarray(q, dtype=float)[idx], -np.inf)
+        else:
+            acc = shield.accelerations
+            # nearest acceleration first, then the lower one: distance plus a tie-breaking nudge
+            score = np.where(
+                safe, -np.abs(acc[None, :] - acc[want][:, None]) - 1e-9 * acc[None, :], -np.inf
+            )
+        best = score.argmax(axis=1)  # (K,)
+        none = ~safe.any(axis=1)
+        best = np.where(none, shield.fallback_action, best)
+        out[idx] = np.where(ok, wanted[idx], best)
+        self.stats.add(idx, ~ok, check, getattr(state, "opposite", None))
+        fb = np.zeros(len(wanted), dtype=bool)
+        fb[idx] = none
+        self.last_wanted, self.last_applied, self.last_fallback = wanted, out, fb
+        self.last_check = check
+        return out
+
+
+def shielded(
+    policy: Any, scenario: ScenarioConfig | None = None, safety: SafetyConfig | None = None
+) -> Any:
+    """``policy`` with the shield: unsafe actions replaced by safe ones, counted per episode.
+
+    Works for any policy of :mod:`pamerge.policies` that sends actions (learned, ``idm-blind``,
+    ``random``); a ``controller="idm"`` policy (SUMO or highway-env drives) is returned unchanged.
+    ``scenario`` is the scenario the env runs (geometry, step, action set); None takes the one a learned
+    policy (``preset.scenario``) or ``idm-blind`` (``cfg``) carries. ``safety`` defaults to
+    :class:`~pamerge.config.SafetyConfig` ``()``; calling this is what turns the shield on.
+    """
+    if getattr(policy, "controller", None) == "idm":
+        return policy
+    if scenario is None:
+        preset = getattr(policy, "preset", None)
+        scenario = getattr(preset, "scenario", None) or getattr(policy, "cfg", None)
+        if not isinstance(scenario, ScenarioConfig):
+            raise ValueError(
+                f"policy {getattr(policy, 'name', policy)!r} carries no scenario: pass the one its env "
+                "runs, shielded(policy, preset.scenario)"
+            )
+    return ShieldedPolicy(policy, scenario, safety)
