@@ -14,7 +14,8 @@ What it assumes (each one is a place a collision can still come from; the tests 
   held for one step, then the ego can brake.
 * **Kinematics of the env**: over one step the speed changes by ``a dt`` clipped to ``[0, v_max]`` and the
   position by ``dt (v + v') / 2`` (SUMO's ballistic update, which ``MergeEnv`` feeds with accelerations
-  clipped exactly so).
+  clipped exactly so). highway-env's native port integrates by explicit Euler sub-steps, a few
+  millimetres per step away from this; ``min_gap`` absorbs it.
 * **The braking the ego can count on** is its own strongest braking action, ``b_e = -min(accelerations)``
   (6 m/s^2), applied step by step as the env applies it (the last step ends at 0 m/s).
 * **Any other vehicle may brake as hard as any vehicle can**: ``SafetyConfig.leader_decel`` (the vehicle
@@ -23,10 +24,10 @@ What it assumes (each one is a place a collision can still come from; the tests 
   told to yield at the merge brakes at ``b_e`` if it must.
 * **Geometry**: positions in S_i are front-bumper coordinates; every vehicle is ``vehicle_length`` long.
   A vehicle below lane 0 (``y < 0``, before the merge point) is on the merge road and its distance to
-  the merge point is the straight line to ``(merge_position, 0)`` -- the SUMO ramp's driven distance is
-  up to 0.13 m longer, highway-env's native sine-shaped ramp's up to 0.27 m shorter; ``min_gap`` covers
-  both. Everything else drives along +x, ``s = x``. This is the path coordinate ``s`` of
-  :mod:`pamerge.sim`, read from (x, y).
+  the merge point is the straight line to ``(merge_position, 0)``: SUMO's straight ramp and junction
+  lane and highway-env's sine-shaped ramp both stay within a few decimetres of it, inside ``min_gap``,
+  so one rule serves both simulators. Everything else drives along +x, ``s = x``. This is the path
+  coordinate ``s`` of :mod:`pamerge.sim`, read from (x, y).
 
 **Car following (RSS, Shalev-Shwartz et al. 2017).** With the bumper gap ``g = s_f - s_i - L`` to the
 front vehicle (speed ``v_f``), an acceleration ``a`` is safe when, after holding ``a`` for one step
@@ -54,10 +55,10 @@ never both safe, as each needs the second vehicle behind the first -- and otherw
 needs less braking to become safe; rooms within ``tie_margin`` are a tie, which the highway vehicle
 wins. The vehicle told to pass second and not yet able to keep the rule falls back (brakes) until it can.
 
-The time to the merge point is the more obvious criterion, and it fails: a merge-road vehicle that had
-stopped just before the merge point (on highway-env's sine-shaped ramp, already half across lane 0) has
-a long arrival time, so it was told to yield to the lane-0 vehicle behind it, which then drove into it.
-By room, the stopped vehicle stays first and the other keeps braking.
+Why not the time to the merge point, the more obvious criterion: a merge-road vehicle that has stopped
+just before the merge point (on highway-env's sine-shaped ramp, already half across lane 0) has a long
+arrival time, so it would be told to yield to the lane-0 vehicle behind it, which then drives into it
+-- a stopped vehicle cannot fall behind. By room, the stopped vehicle stays first and the other brakes.
 
 The order needs no memory to be stable (no hysteresis state): once an order is safe the second vehicle
 keeps it safe (the invariance above) and the other order's room stays negative, so it cannot flip;
@@ -69,7 +70,8 @@ and the case is counted (:class:`ShieldStats`).
 
 **What it cannot see.** S_i holds one opposite vehicle, the one whose distance to the merge point is
 closest to i's. If o's own opposite is another vehicle, o does not know about i: i's decision to go
-first in front of o is then not matched by o yielding (the tests and the README's results count this).
+first in front of o is then not matched by o yielding; only the gaps the rule keeps to everything o
+does see protect i then.
 
 Related shields: MARL_CAVs' priority-based safety supervisor (Chen et al., highway-env) orders the agents
 by lane and distance to the merge end and predicts each action's trajectory on a copy of the whole
