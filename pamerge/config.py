@@ -493,6 +493,14 @@ class SafetyConfig:
     """Merge: of two conflicting vehicles the one passing second is the one that has more room to stay
     behind the other (:mod:`pamerge.safety`); rooms closer than this, m, count as a tie, which the highway
     vehicle wins (it passes first)."""
+    conflict_zone: float = 30.0
+    """Distance before the merge point, m, from which a merge-road vehicle and a lane-0 vehicle can touch
+    (SUMO's 15-degree ramp: about 12 m; highway-env's sine-shaped ramp, which runs beside lane 0 for its
+    last tens of metres: about 28 m). A vehicle that can still stop before it needs no merge order."""
+    hidden_leader: bool = True
+    """Merge: the vehicle passing first also keeps the rule behind the nearest place where a vehicle of
+    the other stream could be without being its opposite vehicle (its information state shows one
+    opposite vehicle only; see :mod:`pamerge.safety`). False trusts that nothing is hidden."""
     replacement: str = "q"
     """How an unsafe action is replaced: ``"q"`` (the safe action of highest Q-value when the policy exposes
     its Q-values, else as ``"nearest"``) or ``"nearest"`` (the safe acceleration nearest the chosen one);
@@ -505,6 +513,9 @@ class SafetyConfig:
         _positive(self, "min_gap", allow_zero=True)
         _positive(self, "leader_decel")
         _positive(self, "tie_margin", allow_zero=True)
+        _positive(self, "conflict_zone", allow_zero=True)
+        if not isinstance(self.hidden_leader, bool):
+            _fail(self, "hidden_leader", self.hidden_leader, "must be True or False")
         if self.replacement not in SHIELD_REPLACEMENTS:
             _fail(
                 self, "replacement", self.replacement, f"choose one of {list(SHIELD_REPLACEMENTS)}"

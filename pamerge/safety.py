@@ -100,6 +100,7 @@ __all__ = [
     "path_coordinate",
     "braking_distance",
     "rss_margin",
+    "stopping_distance",
     "GOES_FIRST",
     "YIELDS",
     "NO_CONFLICT",
@@ -133,6 +134,16 @@ def braking_distance(v: np.ndarray, decel: float, dt: float) -> np.ndarray:
     full = np.floor(v / (decel * dt))  # whole braking steps
     rest = v - full * decel * dt  # (..) m/s left for the last step, in [0, decel dt)
     return (v * v - rest * rest) / (2.0 * decel) + rest * dt / 2.0
+
+
+def stopping_distance(
+    v: np.ndarray, accel: np.ndarray, *, dt: float, v_max: float, ego_decel: float
+) -> np.ndarray:
+    """Distance (m) the ego covers holding ``accel`` for one step and then braking at ``ego_decel`` to a
+    stop, from speed ``v`` (m/s); elementwise, as :func:`rss_margin` counts it."""
+    v = np.asarray(v, dtype=float)
+    v1 = np.clip(v + np.asarray(accel, dtype=float) * dt, 0.0, v_max)
+    return dt * (v + v1) / 2.0 + braking_distance(v1, ego_decel, dt)
 
 
 def rss_margin(
@@ -180,7 +191,12 @@ class ShieldCheck:
     front_margin: np.ndarray
     """``(..., A)`` room left to the front vehicle after each action, m (``inf``: none)."""
     merge_margin: np.ndarray
-    """``(..., A)`` room left to the opposite vehicle as a virtual leader, m (``inf``: no constraint)."""
+    """``(..., A)`` room left under the merge rule, m: to the opposite vehicle as a virtual leader when
+    passing second, to the nearest place a hidden vehicle could be when passing first (``inf``: no
+    merge constraint)."""
+    stop_margin: np.ndarray
+    """``(..., A)`` room, m, left before the conflict zone if the ego stops after the action (``inf``: no
+    merge constraint); an action with ``stop_margin >= 0`` is merge-safe whatever ``merge_margin``."""
     merge_role: np.ndarray
     """``(..., )`` int: :data:`GOES_FIRST`, :data:`YIELDS` or :data:`NO_CONFLICT`."""
     s: np.ndarray
@@ -279,7 +295,34 @@ class Shield:
             margin((s_o - s_e - L)[..., None], v_o[..., None], v_e[..., None], acc),
             np.inf,
         )
-        safe = present[..., None] & (front_margin >= m) & (merge_margin >= m)
+        if self.safety.hidden_leader:
+            # Passing first, the ego must still stay behind any vehicle of the other stream that its
+            # information state hides: one closer to the merge point than the ego by at least
+            # delta = |d_e - d_o| (else it, not o, would be the opposite vehicle), ahead of o on o's road
+            # with o keeping the rule behind it. Its lowest possible position and the lowest possible
+            # stop point under its worst-case braking make a virtual leader (s_h, v_h).
+            delta = np.abs(s_o - s_e)
+            s_h = np.maximum(s_e + delta, s_o + L + m)
+            stop_h = np.maximum(
+                s_h, s_o + braking_distance(v_o, self.ego_decel, self._kw["dt"]) + L + m
+            )
+            v_h = np.sqrt(2.0 * self.safety.leader_decel * (stop_h - s_h))
+            hidden = (role == GOES_FIRST) & (s_h < merge_x)
+            merge_margin = np.where(
+                hidden[..., None],
+                margin((s_h - s_e - L)[..., None], v_h[..., None], v_e[..., None], acc),
+                merge_margin,
+            )
+        # Before the conflict zone the two roads are apart: a vehicle that can still stop before it
+        # cannot touch the other stream, whatever the order; only once it could not does the merge
+        # rule above bind. (Both are kept true by braking, so the union is still invariant.)
+        kw = {k: self._kw[k] for k in ("dt", "v_max", "ego_decel")}
+        stop_margin = (merge_x - self.safety.conflict_zone) - (
+            s_e[..., None] + stopping_distance(v_e[..., None], acc, **kw)
+        )
+        stop_margin = np.where(np.isfinite(merge_margin), stop_margin, np.inf)
+        merge_ok = (merge_margin >= m) | (stop_margin >= 0.0)
+        safe = present[..., None] & (front_margin >= m) & merge_ok
         fallback = present & ~safe.any(axis=-1)
         front_ok = (front_margin >= m).any(axis=-1)
         nan = np.nan
@@ -292,7 +335,15 @@ class Shield:
             axis=-1,
         )
         return ShieldCheck(
-            safe, fallback, front_ok, present, front_margin, merge_margin, role.astype(np.int64), s
+            safe,
+            fallback,
+            front_ok,
+            present,
+            front_margin,
+            merge_margin,
+            stop_margin,
+            role.astype(np.int64),
+            s,
         )
 
     def allowed(self, obs: np.ndarray) -> np.ndarray:
