@@ -65,13 +65,25 @@ keeps it safe (the invariance above) and the other order's room stays negative, 
 while neither is safe the rooms change continuously and the second vehicle's braking widens their
 difference. :class:`ShieldStats` counts the swaps that remain (``merge_flips``).
 
+**The conflict zone.** The two roads only touch in the last ``conflict_zone`` metres before the merge
+point. An action after which the ego could still stop before that zone satisfies the merge rule
+whatever the order: far from the merge nobody has to fall in behind anyone yet, and braking keeps this
+true, so the union of the two ways to be merge-safe is still invariant.
+
+**What the information state hides.** S_i holds one opposite vehicle, the one whose distance to the
+merge point is closest to i's. Another vehicle of the other stream can then be nearer the merge than i
+without i knowing; if o, i's opposite, has it as its own opposite, o does not know about i either, and
+i passing first in front of o would not be matched by anyone yielding (a lane-0 vehicle whose opposite
+switched from the merging vehicle ahead of it to one further back accelerated into the first one). The
+observation itself bounds where such a hidden vehicle k can be: ``|d_k - d_i| >= |d_o - d_i|`` (else k
+would be the opposite), and it is ahead of o on o's road, so at least ``L + min_gap`` ahead of o with a
+worst-case stop point at least o's own stop point plus ``L + min_gap`` (o keeps the rule behind it).
+With ``SafetyConfig.hidden_leader`` (the default) the vehicle passing first keeps the rule behind that
+least favourable hidden vehicle too, unless it can still stop before the conflict zone. A vehicle passing
+second needs no such guard: anything hidden ahead of it is ahead of the vehicle it follows.
+
 **Fallback.** When no action is safe, the strongest braking action is the one allowed (:meth:`Shield.allowed`)
 and the case is counted (:class:`ShieldStats`).
-
-**What it cannot see.** S_i holds one opposite vehicle, the one whose distance to the merge point is
-closest to i's. If o's own opposite is another vehicle, o does not know about i: i's decision to go
-first in front of o is then not matched by o yielding; only the gaps the rule keeps to everything o
-does see protect i then.
 
 Related shields: MARL_CAVs' priority-based safety supervisor (Chen et al., highway-env) orders the agents
 by lane and distance to the merge end and predicts each action's trajectory on a copy of the whole

@@ -220,6 +220,34 @@ def test_merge_tie_goes_to_the_highway() -> None:
     assert c.fallback.tolist() == [True, False]  # the ramp vehicle cannot be behind yet: it brakes
 
 
+def test_far_from_the_merge_the_vehicle_passing_second_may_still_accelerate() -> None:
+    shield = Shield(CFG)
+    ramp = (*_ramp_xy(90.0), 8.0, 0.0)  # 90 m before the merge point ...
+    highway = (CFG.merge_position - 88.0, 0.0, 8.0, 0.0)  # ... beside a lane-0 vehicle
+    c = shield.check(np.stack([obs_row(ramp, opp=highway), obs_row(highway, opp=ramp)]))
+    assert c.merge_role[0] == YIELDS and (c.merge_margin[0] < M).all()  # cannot be behind it yet
+    assert c.safe[0].all()  # but it can stop before the conflict zone whatever it does now
+    near = (*_ramp_xy(36.0), 8.0, 0.0)  # close to the zone: only the actions that can still stop
+    c = shield.check(obs_row(near, opp=(CFG.merge_position - 34.0, 0.0, 8.0, 0.0)))
+    assert c.merge_role == YIELDS and c.safe[0] and not c.safe[-1]
+    assert c.safe.tolist() == (c.stop_margin >= 0).tolist()
+
+
+def test_passing_first_keeps_clear_of_a_vehicle_the_state_may_hide() -> None:
+    # A lane-0 vehicle 40 m before the merge point, its opposite a slow merge-road vehicle 3 m behind
+    # it: a second merge-road vehicle could be hidden just ahead of it.
+    highway = (CFG.merge_position - 40.0, 0.0, 20.0, 0.0)
+    ramp = (*_ramp_xy(43.0), 5.0, 0.0)
+    guarded = Shield(CFG).check(obs_row(highway, opp=ramp))
+    trusting = Shield(CFG, SafetyConfig(hidden_leader=False)).check(obs_row(highway, opp=ramp))
+    assert guarded.merge_role == trusting.merge_role == GOES_FIRST
+    assert trusting.safe.all() and np.isinf(trusting.merge_margin).all()
+    assert not guarded.safe[-1] and (guarded.merge_margin < M).any()
+    # With the opposite far behind nothing can hide between the ego and the merge point.
+    far = (*_ramp_xy(95.0), 5.0, 0.0)
+    assert Shield(CFG).check(obs_row(highway, opp=far)).safe.all()
+
+
 def test_past_the_merge_point_there_is_no_conflict() -> None:
     c = Shield(CFG).check(obs_row((205.0, 0.0, 10.0, 0.0), opp=(150.0, 0.0, 10.0, 0.0)))
     assert c.merge_role == NO_CONFLICT
@@ -391,12 +419,12 @@ def _check_invariance(steps, tol: float) -> tuple[int, int]:
             if s0.front[i] >= 0 and s1.front[i] == s0.front[i]:
                 assert c1.front_margin[i, BRAKE] >= M - tol, (step.state.t, i)
                 n_front += 1
-            if (
-                c0.merge_role[i] == YIELDS
-                and c1.merge_role[i] == YIELDS
-                and s1.opposite[i] == s0.opposite[i]
-            ):
-                assert c1.merge_margin[i, BRAKE] >= M - tol, (step.state.t, i)
+            same_pair = s1.opposite[i] == s0.opposite[i] >= 0
+            if c0.stop_margin[i, a] >= 0 and same_pair:  # merge-safe by the conflict zone: still
+                assert c1.stop_margin[i, BRAKE] >= -tol, (step.state.t, i)  # able to stop before it
+                n_merge += 1
+            elif same_pair and c0.merge_role[i] == YIELDS == c1.merge_role[i]:
+                assert c1.merge_margin[i, BRAKE] >= M - tol, (step.state.t, i)  # still behind o
                 n_merge += 1
     return n_front, n_merge
 
