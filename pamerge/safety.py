@@ -100,12 +100,14 @@ from typing import Any
 import numpy as np
 
 from pamerge.config import N_FEATURES, SafetyConfig, ScenarioConfig
+from pamerge.decision import Decision
 from pamerge.state import SlotState
 
 __all__ = [
     "Shield",
     "ShieldCheck",
     "ShieldStats",
+    "ShieldedDecision",
     "ShieldedPolicy",
     "shielded",
     "safe_action_mask",
@@ -460,6 +462,25 @@ class ShieldStats:
         }
 
 
+@dataclass(frozen=True, eq=False)
+class ShieldedDecision(Decision):
+    """A :class:`~pamerge.decision.Decision` after the shield: ``actions`` are the ones applied, ``q`` and
+    ``attention`` the wrapped policy's; ``wanted`` and ``fallback`` say where the shield stepped in."""
+
+    wanted: np.ndarray | None = None
+    """``(N,)`` int64 the actions the wrapped policy chose (-1: none); differs from ``actions`` where the
+    shield replaced an unsafe one."""
+    fallback: np.ndarray | None = None
+    """``(N,)`` bool: no action was safe, the strongest braking was applied."""
+
+    @property
+    def changed(self) -> np.ndarray:
+        """``(N,)`` bool: the slots whose action the shield replaced."""
+        if self.wanted is None or self.actions is None:
+            return np.zeros(0 if self.actions is None else len(self.actions), dtype=bool)
+        return self.wanted != self.actions
+
+
 class ShieldedPolicy:
     """A policy whose unsafe actions are replaced by safe ones (see :func:`shielded`).
 
@@ -493,9 +514,10 @@ class ShieldedPolicy:
         self.stats = ShieldStats()
         self._last_t = -1
 
-    def act(self, state: SlotState) -> np.ndarray | None:
-        """The wrapped policy's actions, each replaced by a safe one where it is unsafe; None (the
-        simulator drives) passes through unchanged.
+    def act(self, state: SlotState) -> Decision:
+        """The wrapped policy's decision with each unsafe action replaced by a safe one: a
+        :class:`ShieldedDecision` (its Q-values and attention kept, the wanted actions beside the applied
+        ones); a decision without actions (the simulator drives) passes through unchanged.
 
         A state whose step count is not above the last one's, or whose reward terms are all exactly zero
         (the state ``reset`` returns), starts a new episode's counts; call :meth:`begin_episode` to be
@@ -504,11 +526,13 @@ class ShieldedPolicy:
         if state.t <= self._last_t or not any(state.terms.values()):
             self.begin_episode()
         self._last_t = state.t
-        wanted = self.policy.act(state)
-        if wanted is None:
-            return None
-        q = getattr(self.policy, "last_q", None)
-        return self.filter(state, np.asarray(wanted, dtype=np.int64), q)
+        inner = Decision.of(self.policy.act(state))
+        if inner.actions is None:
+            return inner
+        applied = self.filter(state, inner.actions, inner.q)
+        return ShieldedDecision(
+            applied, inner.q, inner.attention, wanted=inner.actions, fallback=self.last_fallback
+        )
 
     def filter(
         self, state: SlotState, wanted: np.ndarray, q: np.ndarray | None = None

@@ -19,6 +19,7 @@ from pamerge.config import (
     ScenarioConfig,
     get_preset,
 )
+from pamerge.decision import Decision
 from pamerge.env import MergeEnv
 from pamerge.policies import RandomPolicy, load_policy, make_env, make_policy
 from pamerge.pretrained import policy_path
@@ -28,6 +29,7 @@ from pamerge.safety import (
     NO_CONFLICT,
     YIELDS,
     Shield,
+    ShieldedDecision,
     ShieldedPolicy,
     braking_distance,
     path_coordinate,
@@ -261,12 +263,10 @@ class _Fixed:
 
     def __init__(self, action: int, q: np.ndarray | None = None) -> None:
         self.name, self.action, self.q = "fixed", action, q
-        self.last_q = None
 
     def act(self, state):
-        if self.q is not None:
-            self.last_q = np.tile(self.q, (len(state.alive), 1))
-        return np.where(state.acting, self.action, -1)
+        q = None if self.q is None else np.tile(self.q, (len(state.alive), 1))
+        return Decision(np.where(state.acting, self.action, -1), q)
 
     def scenario(self, cfg):
         return cfg
@@ -288,7 +288,10 @@ def test_shielded_counts_and_replaces_unsafe_actions() -> None:
     try:
         changed, decisions = 0, 0
         for step in rollout(env, policy, 0, options={"vehicles": _queue()}):
-            wanted, applied = policy.last_wanted, step.actions
+            wanted, applied = step.decision.wanted, step.actions
+            assert isinstance(step.decision, ShieldedDecision)
+            assert (wanted == policy.last_wanted).all() and (applied == policy.last_applied).all()
+            assert (step.decision.changed == (wanted != applied)).all()
             acting = step.state.acting
             decisions += int(acting.sum())
             changed += int((wanted != applied)[acting].sum())
