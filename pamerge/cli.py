@@ -13,6 +13,7 @@ before any simulation runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import zipfile
@@ -80,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="act in this process and learn in a second one (both cores; the fixed schedule of "
         "pamerge.parallel: another run than the sequential one, as reproducible)",
     )
+    _add_shield(t, "train")
     sections = ", ".join(PRESET_SECTIONS)
     _add_set(
         t,
@@ -134,10 +136,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also classify every collision (pamerge.collisions); combines with --workers, --criteria",
     )
+    _add_shield(e, "run every policy that sends actions")
 
     r = sub.add_parser("record", parents=[debug], help="record one episode into a rerun .rrd file")
     r.add_argument("--checkpoint", type=Path, default=None)
-    r.add_argument("--policy", choices=("checkpoint", "idm", "random"), default="checkpoint")
+    r.add_argument(
+        "--policy",
+        choices=("checkpoint", "idm", "idm-fast", "idm-blind", "random"),
+        default="checkpoint",
+    )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--preset", choices=sorted(PRESETS), default=None)
     r.add_argument("--backend", choices=BACKENDS, default="sumo")
@@ -155,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also record IDM on the same seed, in the same file (roads one above the other)",
     )
+    _add_shield(r, "drive the recorded policy")
 
     w = sub.add_parser(
         "sweep",
@@ -242,10 +250,27 @@ def _add_set(parser: argparse.ArgumentParser, help: str) -> None:
     )
 
 
+def _add_shield(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--shield``: the safety shield of :mod:`pamerge.safety` (the preset's ``safety`` section, on)."""
+    parser.add_argument(
+        "--shield",
+        action="store_true",
+        help=f"{what} under the safety shield (pamerge.safety: unsafe accelerations replaced by safe "
+        "ones, from each agent's own information state); the preset's safety section, enabled",
+    )
+
+
+def _with_shield(preset: Preset, on: bool) -> Preset:
+    """``preset`` with its ``safety`` section switched on or off (the other safety fields kept)."""
+    return dataclasses.replace(preset, safety=dataclasses.replace(preset.safety, enabled=on))
+
+
 def _train(a: argparse.Namespace) -> None:
     from pamerge.train import train
 
     preset = get_preset(a.preset).with_overrides(a.overrides)
+    if a.shield:  # off: the preset's own (--set safety.enabled=true also turns it on)
+        preset = _with_shield(preset, True)
     out = train(
         preset,
         a.algo,
@@ -281,9 +306,10 @@ def _evaluate(a: argparse.Namespace) -> None:
     run = evaluate
     if a.causes:
         from pamerge.collisions import evaluate_with_causes as run  # evaluate's result, plus causes
+    # The shield is what --shield says, also for a policy trained with it (its preset has it on).
     result = run(
         specs,
-        preset or get_preset("small"),
+        _with_shield(preset or get_preset("small"), a.shield),
         a.episodes,
         backend=a.backend,
         workers=a.workers,
@@ -309,12 +335,23 @@ def _record(a: argparse.Namespace) -> None:
         )
     preset = get_preset(a.preset) if a.preset else None
     policy, preset = resolve_policy(a.policy, a.checkpoint, preset, seed)
+    safety = _with_shield(preset, True).safety if a.shield else None
     if a.compare:
         for s in record_comparison(
-            policy, seed, out, scenario=preset.scenario, backend=a.backend, focus_agent=a.focus
+            policy,
+            seed,
+            out,
+            scenario=preset.scenario,
+            backend=a.backend,
+            focus_agent=a.focus,
+            shield=safety,
         ):
             print(s.describe())
         return
+    if safety is not None:
+        from pamerge.safety import shielded
+
+        policy = shielded(policy, policy.scenario(preset.scenario), safety)
     env = env_for(policy, preset.scenario, preset.reward, a.backend, seed=seed)
     try:
         print(record_episode(policy, env, seed, out, focus_agent=a.focus).describe())

@@ -16,6 +16,9 @@ The pieces, each written once:
 * :func:`build_result` -- the ``{"config", "episodes", "summary"}`` dict of those rows;
 * :func:`merge_results` -- two results as one: other policies' rows added (a sweep's per-run tasks), or
   fields filled from a re-run of the same episodes (the ``criteria`` reruns);
+* the shield (:mod:`pamerge.safety`): with ``preset.safety.enabled`` :func:`run_policies` runs every
+  policy that sends actions shielded and adds the shield's counts to its rows (``pamerge evaluate
+  --shield``);
 * :func:`summarise` -- the per-label summary; its intervals come from :mod:`pamerge.stats`
   (:func:`confidence_interval` and :func:`paired_difference` are re-exported here).
 
@@ -68,6 +71,7 @@ from pamerge.env import MergeEnv
 from pamerge.interrupt import signals_held, terminate_raises, worker_init
 from pamerge.policies import Policy, make_env, make_policy
 from pamerge.runner import run_episode
+from pamerge.safety import ShieldedPolicy, shielded
 from pamerge.seeds import EVAL_SEED_BASE, VALIDATION_SEED_BASE, eval_seeds
 from pamerge.sim import Snapshot
 from pamerge.stats import confidence_interval, paired_difference  # re-exported: notebooks use them
@@ -106,8 +110,11 @@ SUMMARY_METRICS = (
     "collision_free",
     "arrivals",
     "waiting_time",
+    "shield_intervention_rate",
+    "shield_fallbacks",
 )
-"""Summarised metrics; one missing from some episode row (``collisions_mingap`` on highway-env) is left out."""
+"""Summarised metrics; one missing from some episode row (``collisions_mingap`` on highway-env, the
+``shield_`` ones of an evaluation without the shield) is left out."""
 
 
 @dataclass(frozen=True)
@@ -291,17 +298,24 @@ def _run_chunk(
                     seed=0, n_actions=preset.scenario.n_actions, scenario=preset.scenario
                 )
                 scenario = policy.scenario(preset.scenario)
+                if preset.safety.enabled:  # IDM (the simulator drives) comes back unchanged
+                    policy = shielded(policy, scenario, preset.safety)
+                shielding = isinstance(policy, ShieldedPolicy)
                 if env is None or (env.controller, env.scenario) != (policy.controller, scenario):
                     if env is not None:
                         env.close()  # libsumo: one simulation per process
                         env = None
                     env = make_env(policy, preset.scenario, preset.reward, backend)
-                start_episode = getattr(policy, "start_episode", None)  # the random policy's
+                start_episode = getattr(
+                    policy, "start_episode", None
+                )  # the random policy's; a shielded one's
                 for s in seeds:
                     if start_episode is not None:
                         start_episode(s)
                     row = run_scored_episode(env, policy, s)
                     row["source"] = spec.checkpoint or spec.name  # which checkpoint (training seed)
+                    if shielding:
+                        row.update(policy.stats.as_dict())  # shield_interventions, ... this episode
                     if on_episode is not None:
                         on_episode(env, spec, row)
                     out.setdefault(spec.key, []).append(row)
@@ -358,6 +372,11 @@ def run_policies(
     splits the seeds between that many spawned subprocesses (worker ``k`` runs ``seeds[k::workers]``).
     Rows of specs sharing a label (several checkpoints of one algorithm) stay in spec order within a
     seed. Ctrl-C or SIGTERM stops every worker and closes every env (:mod:`pamerge.interrupt`).
+
+    With ``preset.safety.enabled`` every policy that sends actions runs under the shield
+    (:func:`pamerge.safety.shielded` with ``preset.safety``; IDM, which the simulator drives, runs as it
+    is) and its rows gain the episode's shield counts (:meth:`ShieldStats.as_dict
+    <pamerge.safety.ShieldStats.as_dict>`: ``shield_intervention_rate``, ``shield_fallbacks``, ...).
     """
     workers = _check_workers(workers)
     seeds = [int(s) for s in seeds]

@@ -71,6 +71,7 @@ from pamerge.run_folder import (
     write_metrics,
 )
 from pamerge.runner import rollout
+from pamerge.safety import Shield
 from pamerge.seeds import episode_seed
 from pamerge.validation import Validator
 
@@ -150,7 +151,13 @@ def _learner_main(
                 state["replay"]
             )  # a damaged file: the CheckpointError the sequential loop gives
             if state.get("replay")
-            else ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
+            else ReplayBuffer(
+                tc.buffer_size,
+                sc.n_vehicles,
+                sc.window,
+                sc.n_actions,
+                masks=preset.safety.enabled,  # the shield's allowed actions, as the actor sends them
+            )
         )
         conn.send(("ready",))
         while True:
@@ -316,7 +323,8 @@ def train_parallel(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread per process: the two processes take the two cores
     env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
-    actor = EpsilonGreedyActor(learner, rng)
+    shield = Shield(sc, preset.safety) if preset.safety.enabled else None
+    actor = EpsilonGreedyActor(learner, rng, shield=shield)
     validator = Validator(out, run, env, learner, total, resumed)
     t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
     bar = tqdm(
@@ -382,12 +390,15 @@ def train_parallel(
             # -- act one episode with the weights of now ------------------------------------------
             eps = actor.epsilon = epsilon(k, tc)
             ep_seed = episode_seed(seed, k)
-            local = ReplayBuffer(sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions)
+            local = ReplayBuffer(
+                sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions, masks=shield is not None
+            )
             focus = EpisodeAttention()
             n_updates, j = 0, -1
+            actor.begin_episode()
             for step in rollout(env, actor, ep_seed):
                 focus.add(step.decision.attention, neighbour_masks(step.state))
-                j = local.add_step(k, step, j)
+                j = local.add_step(k, step, j, **actor.masks(step))
                 total_steps += 1
                 # The learner will hold every step acted so far: the sequential loop's count of stored
                 # transitions at this step.
@@ -395,6 +406,7 @@ def train_parallel(
                     n_updates += 1
             m = env.episode_metrics()
             row = episode_row(k, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
+            row |= actor.shield_row()
             pending = {"episode": k, "records": local.records(), "n_updates": n_updates, "row": row}
             bar.update(1)
             bar.set_postfix(

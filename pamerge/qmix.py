@@ -33,6 +33,7 @@ from pamerge.config import ModelConfig, ScenarioConfig, TrainConfig
 from pamerge.decision import Decision
 from pamerge.nn import AgentQNetwork, QMixer
 from pamerge.replay import Batch
+from pamerge.safety import Shield, ShieldStats
 
 __all__ = [
     "epsilon",
@@ -98,21 +99,44 @@ def chosen_q(q: Tensor, actions: Tensor) -> Tensor:
     return q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
 
 
-def greedy_q(q_target: Tensor, q_online: Tensor | None = None) -> Tensor:
-    """``max_a Q_i`` per agent ``(B, N)``; with ``q_online`` the double-Q choice (online argmax)."""
+def greedy_q(
+    q_target: Tensor, q_online: Tensor | None = None, allowed: Tensor | None = None
+) -> Tensor:
+    """``max_a Q_i`` per agent ``(B, N)``; with ``q_online`` the double-Q choice (online argmax).
+
+    ``allowed`` ``(B, N, A)`` bool (the safety shield's actions, :mod:`pamerge.safety`) restricts the max
+    and the argmax to those actions; a row allowing none counts as allowing all."""
+    if allowed is not None:
+        allowed = allowed | ~allowed.any(-1, keepdim=True)
+        if q_online is None:
+            return q_target.masked_fill(~allowed, -torch.inf).max(-1).values
+        return chosen_q(q_target, q_online.masked_fill(~allowed, -torch.inf).argmax(-1))
     if q_online is None:
         return q_target.max(-1).values
     return chosen_q(q_target, q_online.argmax(-1))
 
 
 def epsilon_greedy(
-    q: np.ndarray, alive: np.ndarray, eps: float, rng: np.random.Generator
+    q: np.ndarray,
+    alive: np.ndarray,
+    eps: float,
+    rng: np.random.Generator,
+    allowed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Actions ``(N,)`` from values ``q (N, A)``: random with probability ``eps``, else greedy; -1 if absent."""
+    """Actions ``(N,)`` from values ``q (N, A)``: random with probability ``eps``, else greedy; -1 if absent.
+
+    ``allowed`` ``(N, A)`` bool (the safety shield's actions, every row with at least one) restricts both:
+    the greedy action is the best allowed one, a random one is drawn uniformly among the allowed."""
     n, a = q.shape
-    greedy = q.argmax(-1)
-    explore = rng.random(n) < eps
-    random = rng.integers(0, a, size=n)
+    if allowed is None:
+        greedy = q.argmax(-1)
+        explore = rng.random(n) < eps
+        random = rng.integers(0, a, size=n)
+    else:
+        greedy = np.where(allowed, q, -np.inf).argmax(-1)
+        explore = rng.random(n) < eps
+        k = rng.integers(0, allowed.sum(-1))  # (N,) which allowed action, counted from the lowest
+        random = (np.cumsum(allowed, -1) > k[:, None]).argmax(-1)
     return np.where(alive, np.where(explore, random, greedy), -1)
 
 
@@ -120,15 +144,57 @@ class EpsilonGreedyActor:
     """The exploring policy of training: :func:`epsilon_greedy` on the learner's online values.
 
     Set ``epsilon`` before each episode; ``rng`` is the run's generator (exploration draws come from it).
+    With ``shield`` (a :class:`pamerge.safety.Shield`) both the greedy and the random choice are made
+    among the actions it allows (:meth:`allowed`), and ``stats`` (a :class:`pamerge.safety.ShieldStats`,
+    fresh from :meth:`begin_episode`) counts the decisions whose greedy action it ruled out (the
+    intervention rate of the greedy policy under the shield) and its fallbacks.
     """
 
     name = "epsilon-greedy"
     controller = "rl"
 
     def __init__(
-        self, learner: QMixLearner, rng: np.random.Generator, epsilon: float = 1.0
+        self,
+        learner: QMixLearner,
+        rng: np.random.Generator,
+        epsilon: float = 1.0,
+        shield: Shield | None = None,
     ) -> None:
         self.learner, self.rng, self.epsilon = learner, rng, epsilon
+        self.shield = shield
+        self.stats = ShieldStats()
+        self._cache: tuple[Any, np.ndarray, Any] | None = None  # (state, allowed, check) of the last
+
+    def begin_episode(self) -> None:
+        """Start a new episode's shield counts."""
+        self.stats, self._cache = ShieldStats(), None
+
+    def _checked(self, state: Any) -> tuple[np.ndarray, Any]:
+        if self._cache is None or self._cache[0] is not state:  # each state is checked once
+            check = self.shield.check(state.obs)
+            self._cache = (state, self.shield.allowed_by(check), check)
+        return self._cache[1], self._cache[2]
+
+    def allowed(self, state: Any) -> np.ndarray:
+        """``(N, A)`` bool: the actions the shield allows in ``state`` (all, without a shield)."""
+        if self.shield is None:
+            return np.ones((len(state.alive), self.learner.agent.n_actions), dtype=bool)
+        return self._checked(state)[0]
+
+    def masks(self, step: Any) -> dict[str, np.ndarray]:
+        """The allowed actions of a :class:`~pamerge.runner.Step`'s two states, as keyword arguments of
+        :meth:`ReplayBuffer.add_step <pamerge.replay.ReplayBuffer.add_step>` (none without a shield)."""
+        if self.shield is None:
+            return {}
+        return {"allowed": self.allowed(step.state), "next_allowed": self.allowed(step.next)}
+
+    def shield_row(self) -> dict[str, float]:
+        """The episode's ``metrics.csv`` shield columns (:data:`pamerge.run_folder.SHIELD_COLUMNS`;
+        none without a shield)."""
+        if self.shield is None:
+            return {}
+        st = self.stats
+        return {"shield_intervention_rate": st.intervention_rate, "shield_fallbacks": st.fallbacks}
 
     def act(self, state: Any) -> Decision:
         """``(N,)`` actions for ``state`` (a :class:`~pamerge.state.SlotState`), -1 where absent, with
@@ -136,7 +202,14 @@ class EpsilonGreedyActor:
         q, att = self.learner.agent.decide_with_attention(torch.from_numpy(state.obs))
         q = q.numpy()  # (N, A), = learner.q_values(state.obs) bit for bit
         attention = None if att is None else {k: v.numpy() for k, v in att.items()}
-        return Decision(epsilon_greedy(q, state.alive, self.epsilon, self.rng), q, attention)
+        if self.shield is None:
+            return Decision(epsilon_greedy(q, state.alive, self.epsilon, self.rng), q, attention)
+        allowed, check = self._checked(state)
+        actions = epsilon_greedy(q, state.alive, self.epsilon, self.rng, allowed)
+        idx = np.flatnonzero(state.alive)
+        ruled_out = ~allowed[idx, q[idx].argmax(-1)]  # the greedy action was unsafe
+        self.stats.add(idx, ruled_out, check, getattr(state, "opposite", None))
+        return Decision(actions, q, attention)
 
 
 _MIN_ROWS = 2
@@ -281,8 +354,9 @@ class QMixLearner:
             q_next_o = (
                 agent_q(self.agent, next_obs, next_alive) if self.train_cfg.double_q else None
             )
+            allowed = None if batch.next_allowed is None else torch.from_numpy(batch.next_allowed)
             next_tot = self.target_mixer(
-                greedy_q(q_next_t, q_next_o), next_obs.reshape(b, -1), next_alive
+                greedy_q(q_next_t, q_next_o, allowed), next_obs.reshape(b, -1), next_alive
             )
             y = td_target(
                 torch.from_numpy(batch.reward) * reward_scale,

@@ -41,6 +41,7 @@ class Batch:
     done: np.ndarray  # (B,) float32: 1 where the episode ended (no bootstrap)
     next_obs: np.ndarray  # (B, N, obs_dim) float32
     next_alive: np.ndarray  # (B, N) bool: agents still in the network after the step
+    next_allowed: np.ndarray | None = None  # (B, N, A) bool: the shield's actions in the next state
 
 
 def index_dtype(count: int) -> np.dtype:
@@ -57,11 +58,23 @@ class ReplayBuffer:
     FIELDS = ("kin", "nbr", "alive", "actions", "reward", "done", "time", "episode")
 
     def __init__(
-        self, capacity: int, n_agents: int, window: int, n_actions: int = len(ACCELERATIONS)
+        self,
+        capacity: int,
+        n_agents: int,
+        window: int,
+        n_actions: int = len(ACCELERATIONS),
+        *,
+        masks: bool = False,
     ) -> None:
         if capacity < 2:
             raise ValueError(f"capacity = {capacity} is invalid: must be >= 2")
         self.capacity, self.n, self.window, self.n_actions = capacity, n_agents, window, n_actions
+        self.masks = bool(masks)
+        if self.masks:
+            # The safety shield's allowed actions of each record's state, one bit per action
+            # (np.packbits: ceil(A / 8) bytes per agent, 2 for 9 actions); all ones = no restriction.
+            self.FIELDS = (*ReplayBuffer.FIELDS, "allowed")
+            self.allowed = np.full((capacity, n_agents, (n_actions + 7) // 8), 255, np.uint8)
         self.kin = np.zeros(
             (capacity, n_agents, N_FEATURES), np.float32
         )  # newest frame, zeros when absent
@@ -82,9 +95,12 @@ class ReplayBuffer:
         self._has_next = np.zeros(capacity, bool)  # transition j -> j+1 is complete
 
     # -- writing -----------------------------------------------------------------------------------
-    def add(self, episode: int, tr: SlotState) -> int:
-        """Store the state ``tr`` (after a reset or a step) of episode ``episode``; returns its index."""
+    def add(self, episode: int, tr: SlotState, allowed: np.ndarray | None = None) -> int:
+        """Store the state ``tr`` (after a reset or a step) of episode ``episode``; returns its index.
+        ``allowed`` ``(N, A)`` bool: the shield's actions in it (a buffer with ``masks``; None: all)."""
         j = self.pos
+        if self.masks:
+            self.allowed[j] = 255 if allowed is None else np.packbits(allowed, axis=-1)
         self.kin[j], self.alive[j], self.time[j], self.episode[j] = (
             tr.frame,
             tr.alive,
@@ -101,14 +117,23 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         return j
 
-    def add_step(self, episode: int, step: Step, index: int = -1) -> int:
+    def add_step(
+        self,
+        episode: int,
+        step: Step,
+        index: int = -1,
+        *,
+        allowed: np.ndarray | None = None,
+        next_allowed: np.ndarray | None = None,
+    ) -> int:
         """Store one :class:`pamerge.runner.Step`: its state (unless ``index`` already holds it; -1: not
         yet), the joint action and what followed (``done`` = the env's ``terminated``: no bootstrap), and
-        the next state. Returns the next state's record index, to pass with the following step."""
+        the next state. Returns the next state's record index, to pass with the following step.
+        ``allowed`` / ``next_allowed``: the shield's ``(N, A)`` actions in the two states (see :meth:`add`)."""
         if index < 0:
-            index = self.add(episode, step.state)
+            index = self.add(episode, step.state, allowed)
         self.set_outcome(index, np.maximum(step.actions, 0), step.next.reward, step.next.terminated)
-        return self.add(episode, step.next)
+        return self.add(episode, step.next, next_allowed)
 
     def set_outcome(self, index: int, actions: np.ndarray, reward: float, done: bool) -> None:
         """Attach to record ``index`` the joint action taken from it and what followed."""
@@ -179,7 +204,12 @@ class ReplayBuffer:
             done=self.done[idx].astype(np.float32),
             next_obs=self.observations(nxt),
             next_alive=self.alive[nxt],
+            next_allowed=self.allowed_actions(nxt) if self.masks else None,
         )
+
+    def allowed_actions(self, idx: np.ndarray) -> np.ndarray:
+        """``(B, N, A)`` bool: the shield's allowed actions stored with records ``idx`` (``masks`` only)."""
+        return np.unpackbits(self.allowed[idx], axis=-1, count=self.n_actions).astype(bool)
 
     # -- size and persistence ----------------------------------------------------------------------
     @staticmethod
@@ -216,9 +246,15 @@ class ReplayBuffer:
         """Inverse of :meth:`save`."""
         with np.load(path, allow_pickle=False) as z:
             n_actions = int(z["n_actions"]) if "n_actions" in z.files else len(ACCELERATIONS)
-            buf = cls(int(z["capacity"]), int(z["n"]), int(z["window"]), n_actions)
+            buf = cls(
+                int(z["capacity"]),
+                int(z["n"]),
+                int(z["window"]),
+                n_actions,
+                masks="allowed" in z.files,
+            )
             size = int(z["size"])
-            for k in cls.FIELDS:
+            for k in buf.FIELDS:
                 getattr(buf, k)[:size] = z[k]
             buf._has_next[:size] = z["has_next"]
             buf.pos, buf.size = int(z["pos"]), size

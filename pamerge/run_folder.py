@@ -63,6 +63,7 @@ __all__ = [
     "PARALLEL",
     "SCHEDULES",
     "METRICS_COLUMNS",
+    "SHIELD_COLUMNS",
     "VALIDATION_COLUMNS",
     "Difference",
     "RunConfig",
@@ -112,6 +113,11 @@ METRICS_COLUMNS = (
 )
 """Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
 for VQMIX and for an encoder no decision of the episode used; ``wall_time`` in s since the run began."""
+
+SHIELD_COLUMNS = ("shield_intervention_rate", "shield_fallbacks")
+"""The columns ``metrics.csv`` gains in a run trained with the safety shield (``pamerge train --shield``):
+the share of the episode's agent decisions whose greedy action the shield ruled out, and the decisions
+with no safe action (:class:`pamerge.safety.ShieldStats`)."""
 
 VALIDATION_COLUMNS = (
     "episode",
@@ -341,8 +347,10 @@ def read_validation(folder: Path | str) -> dict[str, np.ndarray] | None:
 
 
 def write_metrics(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write ``folder/metrics.csv`` (atomically)."""
-    write_csv(Path(folder) / METRICS, METRICS_COLUMNS, rows)
+    """Write ``folder/metrics.csv`` (atomically); a run with the safety shield also gets
+    :data:`SHIELD_COLUMNS`."""
+    shield = bool(rows) and SHIELD_COLUMNS[0] in rows[0]
+    write_csv(Path(folder) / METRICS, METRICS_COLUMNS + (SHIELD_COLUMNS if shield else ()), rows)
 
 
 def write_validation(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:

@@ -363,7 +363,10 @@ class Shield:
     def allowed(self, obs: np.ndarray) -> np.ndarray:
         """``(..., A)`` bool: the safe actions, or the strongest braking alone where none is safe (absent
         rows: every action, so a mask over all slots never leaves a row empty)."""
-        c = self.check(obs)
+        return self.allowed_by(self.check(obs))
+
+    def allowed_by(self, c: ShieldCheck) -> np.ndarray:
+        """:meth:`allowed` from a verdict already computed (``c = check(obs)``)."""
         out = c.safe.copy()
         out[c.fallback] = False
         out[c.fallback, self.fallback_action] = True
@@ -495,7 +498,7 @@ class ShieldedPolicy:
         self, policy: Any, scenario: ScenarioConfig, safety: SafetyConfig | None = None
     ) -> None:
         self.policy = policy
-        self.name = f"{policy.name}+shield"
+        self.name = f"{policy.name}-shield"  # "+" would need escaping in rerun entity paths
         self.controller = policy.controller
         self.shield = Shield(scenario, safety)
         self.stats = ShieldStats()
@@ -513,6 +516,14 @@ class ShieldedPolicy:
         """Start counting a new episode (also detected by itself: see :meth:`act`)."""
         self.stats = ShieldStats()
         self._last_t = -1
+
+    def start_episode(self, scenario_seed: int) -> None:
+        """Before the episode of ``scenario_seed``: start counting it (:meth:`begin_episode`) and hand the
+        seed on to the wrapped policy if it takes one (the random policy draws each episode from it)."""
+        self.begin_episode()
+        inner = getattr(self.policy, "start_episode", None)
+        if inner is not None:
+            inner(scenario_seed)
 
     def act(self, state: SlotState) -> Decision:
         """The wrapped policy's decision with each unsafe action replaced by a safe one: a

@@ -8,6 +8,12 @@ bottom: set up (or resume), then for each episode act ε-greedily, store the tra
 ``target_update_episodes`` episodes, log a row of ``metrics.csv``, validate (keeping ``best.pt``) and
 checkpoint every ``checkpoint_every`` episodes.
 
+With ``preset.safety.enabled`` (``pamerge train --shield``) the agents act under the safety shield
+(:mod:`pamerge.safety`): the ε-greedy choice is made among the actions it allows, the replay stores each
+state's allowed actions as bits, the TD target's max over the next state is taken over those only
+(:func:`pamerge.qmix.greedy_q`), validation runs the greedy policy shielded, and ``metrics.csv`` gains
+:data:`~pamerge.run_folder.SHIELD_COLUMNS`.
+
 What the run folder holds (``config.json``, ``metrics.csv``, ``validation.csv``, ``checkpoint.pt`` +
 replay, ``best.pt``, ``policy.pt``) is :mod:`pamerge.run_folder`'s.
 
@@ -66,6 +72,7 @@ from pamerge.run_folder import (
     write_metrics,
 )
 from pamerge.runner import rollout
+from pamerge.safety import Shield
 from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed
 from pamerge.validation import Validator
 
@@ -186,7 +193,10 @@ def _train_sequential(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)  # exploration and replay sampling
     learner = QMixLearner(sc, preset.model, tc, attention=get_algorithm(algo).attention)
-    replay = ReplayBuffer(tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions)
+    shield = Shield(sc, preset.safety) if preset.safety.enabled else None
+    replay = ReplayBuffer(
+        tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions, masks=shield is not None
+    )
     start, total_steps, rows = 0, 0, []
     if resumed is not None:
         learner.load_state_dict(resumed.checkpoint["learner"])
@@ -194,7 +204,7 @@ def _train_sequential(
         resumed.restore_rngs(rng)
         start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
     env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
-    actor = EpsilonGreedyActor(learner, rng)
+    actor = EpsilonGreedyActor(learner, rng, shield=shield)
     validator = Validator(out, run, env, learner, total, resumed)
     # wall_time continues across a resume
     t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
@@ -236,10 +246,11 @@ def _train_sequential(
             losses: list[float] = []
             focus = EpisodeAttention()
             j = -1
+            actor.begin_episode()
             for step in rollout(env, actor, ep_seed):
                 focus.add(step.decision.attention, neighbour_masks(step.state))
                 # Terminal (no bootstrap) or truncated (time limit: bootstrap) is the env's decision.
-                j = replay.add_step(ep, step, j)
+                j = replay.add_step(ep, step, j, **actor.masks(step))
                 total_steps += 1
                 # -- learn ------------------------------------------------------------------------
                 if update_due(total_steps, replay.n_transitions, tc):
@@ -258,7 +269,7 @@ def _train_sequential(
                 learner.update_target()
             m = env.episode_metrics()
             row = episode_row(ep, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
-            rows.append(with_updates(row, losses))
+            rows.append(with_updates(row | actor.shield_row(), losses))
             bar.set_postfix(
                 reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}"
             )

@@ -42,6 +42,7 @@ from pamerge.run_folder import (
     write_validation,
 )
 from pamerge.runner import run_episode
+from pamerge.safety import shielded
 from pamerge.seeds import validation_seeds
 
 if TYPE_CHECKING:
@@ -165,6 +166,8 @@ class Validator:
         self.rows: list[Mapping[str, Any]] = list(resumed.validation_rows) if resumed else []
         self.best: dict[str, Any] | None = resumed.best if resumed else None
         self.greedy = QMIXPolicy(learner.agent, run.algo, run.preset)  # puts the network in eval()
+        if run.preset.safety.enabled:  # a run trained with the shield is checked with it
+            self.greedy = shielded(self.greedy, run.preset.scenario, run.preset.safety)
         learner.agent.train()
 
     def due(self, done: int) -> bool:

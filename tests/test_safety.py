@@ -348,7 +348,7 @@ def test_idm_passes_through_and_scenario_is_required_when_unknown() -> None:
     with pytest.raises(ValueError, match="carries no scenario"):
         shielded(RandomPolicy(0))
     blind = shielded(make_policy("idm-blind", scenario=CFG))
-    assert blind.shield.scenario == CFG and blind.name == "idm-blind+shield"
+    assert blind.shield.scenario == CFG and blind.name == "idm-blind-shield"
     learned = shielded(load_policy(policy_path("pa-qmix")))
     assert learned.shield.scenario == get_preset("small").scenario
 

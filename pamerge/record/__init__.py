@@ -39,11 +39,17 @@ Entity tree (``{root}`` is empty for one episode, e.g. ``idm`` / ``pa-qmix`` in 
     agents/vehNN/chosen             BarChart (1,): the chosen action's bar, drawn over ``q`` in yellow
     agents/vehNN/action             Scalars: the chosen action index
     agents/vehNN/command, .../speed Scalars: the chosen acceleration (m/s^2), the speed (m/s)
+    agents/vehNN/wanted             Scalars (points), under the safety shield only: the acceleration the
+                                    policy wanted at the decisions where the shield replaced it
     reward/total, reward/return     Scalars: r(t) and its running sum
     reward/terms/<term>             Scalars: the 8 named terms of ``pamerge.reward.TERMS``
     events                          TextLog: "time s  [root: ]what" for departures, arrivals, collisions
+                                    and, under the shield, each stretch of replaced decisions of an agent
+                                    ("shield: vehNN wanted +2.0, applied -6.0 m/s², 3 step(s)")
 
-Only what a policy has is logged: IDM and random have no attention or Q-values, VQMIX no attention.
+Only what a policy has is logged: IDM and random have no attention or Q-values, VQMIX no attention; a
+policy under the safety shield (``pamerge record --shield``, :func:`pamerge.safety.shielded`) also logs
+what it wanted where the shield stepped in.
 
 Choosing the agent: the layout (see :mod:`~pamerge.record.layout`) shows the agent ``focus_agent``
 (default: the one on the road longest, see :meth:`EpisodeTrace.default_focus`), and the time panel opens

@@ -194,7 +194,12 @@ def _focus_panels(
         )
     speed = [entity_path(r, "agents", focus, "speed") for r in traces]
     speed += [
-        entity_path(r, "agents", focus, "command") for r, tr in traces.items() if tr.q is not None
+        entity_path(r, "agents", focus, "command")
+        for r, tr in traces.items()
+        if tr.q is not None or tr.wanted is not None
+    ]
+    speed += [
+        entity_path(r, "agents", focus, "wanted") for r, tr in traces.items() if tr.wanted is not None
     ]
     panels.append(rrb.TimeSeriesView(name=f"speed m/s, command m/s² ({focus})", contents=speed))
     return panels

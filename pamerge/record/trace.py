@@ -20,6 +20,7 @@ from pamerge.observation import NONE
 from pamerge.policies import Policy, QMIXPolicy
 from pamerge.reward import TERMS
 from pamerge.runner import rollout
+from pamerge.safety import ShieldedPolicy
 from pamerge.scenario import agent_name
 from pamerge.seeds import check_seed
 from pamerge.state import SlotState
@@ -106,6 +107,11 @@ class EpisodeTrace:
     """``(K, N, A)`` float32 Q-values, or None for policies without them."""
     attention: dict[str, np.ndarray] | None = None
     """``{"front"|"opposite": (K, N, H, T, T)}`` float32 attention weights, or None."""
+    wanted: np.ndarray | None = None
+    """``(K, N)`` int: under the safety shield (:mod:`pamerge.safety`), the action the policy chose before
+    the shield (``action`` is the one applied; they differ where it stepped in), or None without it."""
+    fallback: np.ndarray | None = None
+    """``(K, N)`` bool: under the shield, no action was safe and the strongest braking was applied."""
     metrics: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -171,6 +177,8 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
             "q",
             "front_att",
             "opposite_att",
+            "wanted",
+            "fallback",
         )
     }
     hit = np.zeros(len(names), dtype=bool)
@@ -205,6 +213,10 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
             np.full(len(names), -1) if step.actions is None else step.actions.copy()
         )
         q, att = step.decision.q, step.decision.attention
+        wanted = getattr(step.decision, "wanted", None)  # a ShieldedDecision's (pamerge.safety)
+        if wanted is not None:
+            rows["wanted"].append(np.asarray(wanted).copy())
+            rows["fallback"].append(np.asarray(step.decision.fallback).copy())
         if q is not None:
             rows["q"].append(np.asarray(q, dtype=np.float32))
         if att is not None:
@@ -240,6 +252,12 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
             if stack["front_att"] is not None
             else None
         ),
+        wanted=stack["wanted"] if stack["wanted"] is not None and len(stack["wanted"]) == k else None,
+        fallback=(
+            stack["fallback"]
+            if stack["fallback"] is not None and len(stack["fallback"]) == k
+            else None
+        ),
         metrics=env.episode_metrics(),
     )
 
@@ -251,8 +269,9 @@ def check_policy(policy: Policy, env: MergeEnv) -> None:
             f"policy {policy.name!r} needs MergeEnv(controller={policy.controller!r}), "
             f"the env has controller={env.controller!r}"
         )
-    if isinstance(policy, QMIXPolicy):
-        check_fits(policy, env.scenario)
+    inner = policy.policy if isinstance(policy, ShieldedPolicy) else policy
+    if isinstance(inner, QMIXPolicy):
+        check_fits(inner, env.scenario)
 
 
 def check_fits(policy: QMIXPolicy, cfg: ScenarioConfig) -> None:

@@ -14,7 +14,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pamerge.checkpoint import atomic_write
-from pamerge.config import ScenarioConfig
+from pamerge.config import SafetyConfig, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.interrupt import terminate_raises
 from pamerge.observation import NONE
@@ -38,6 +38,7 @@ from pamerge.record.trace import (
     trace_episode,
 )
 from pamerge.reward import TERMS
+from pamerge.safety import shielded
 from pamerge.seeds import check_seed
 
 __all__ = ["APP_ID", "RecordingSummary", "record_episode", "record_comparison"]
@@ -52,6 +53,7 @@ _SPEED, _SPEED_IDM = (
     (190, 190, 190, 255),
 )  # a learned policy's speed, IDM's (or random's)
 _Q_COLOUR, _CHOSEN = (120, 140, 160, 255), (255, 200, 60, 255)
+_WANTED = (214, 39, 40, 255)  # the shield: what the policy wanted where it was replaced
 _BAR = 0.8  # bar width in the charts: accelerations (m/s^2) or lags (steps)
 # line radii in UI points (negative in rerun): as thick at every zoom, on the whole road and zoomed in
 _OUTLINE, _ARROW_RADIUS = -1.5, -2.5
@@ -365,6 +367,22 @@ class _Writer:
         )
         if (act >= 0).any():
             self.series(f"{base}/command", f"{tr.policy} command", _CHOSEN)
+        if tr.wanted is not None:
+            # the shield: the acceleration the policy wanted, at the decisions where it was replaced
+            want = tr.wanted[decided, i]
+            changed = (want != act) & (want >= 0)
+            if changed.any():
+                accel = np.asarray(tr.scenario.accelerations, dtype=float)
+                self.send(
+                    f"{base}/wanted",
+                    decided[changed],
+                    rr.Scalars.columns(scalars=accel[want[changed]]),
+                )
+                self.rec.log(
+                    entity_path(self.root, f"{base}/wanted"),
+                    rr.SeriesPoints(names=f"{tr.policy}: wanted, shield replaced", colors=_WANTED),
+                    static=True,
+                )
         lengths = on.astype(int)
         if tr.q is not None:
             x = np.asarray(tr.scenario.accelerations, dtype=float)
@@ -457,6 +475,34 @@ class _Writer:
         for j, term in enumerate(TERMS):
             self.send(f"reward/terms/{term}", rows, rr.Scalars.columns(scalars=tr.terms[:, j]))
 
+    def shield_events(self) -> list[tuple[int, str]]:
+        """``(state row, text)`` for each stretch of decisions in which the shield replaced an agent's
+        action: the first step's wanted and applied accelerations, and how many steps it lasted."""
+        tr = self.tr
+        if tr.wanted is None:
+            return []
+        accel = np.asarray(tr.scenario.accelerations, dtype=float)
+        changed = (tr.wanted != tr.action) & (tr.wanted >= 0)  # (K, N)
+        out = []
+        for i in np.flatnonzero(changed.any(0)):
+            c = changed[:, i].astype(int)
+            starts = np.flatnonzero(np.diff(c, prepend=0) == 1)
+            ends = np.flatnonzero(np.diff(c, append=0) == -1)
+            for a, b in zip(starts, ends):
+                fb = (
+                    " (no safe action: fallback)"
+                    if tr.fallback is not None and tr.fallback[a, i]
+                    else ""
+                )
+                out.append(
+                    (
+                        int(a),
+                        f"shield: {tr.names[i]} wanted {accel[tr.wanted[a, i]]:+.1f}, applied "
+                        f"{accel[tr.action[a, i]]:+.1f} m/s²{fb}, {b - a + 1} step(s)",
+                    )
+                )
+        return out
+
     def events(self) -> None:
         tr = self.tr
         rows: list[int] = []
@@ -469,6 +515,8 @@ class _Writer:
             text.append(f"{tr.time[k]:5.1f} s  {self.root + ': ' if self.root else ''}{line}")
             level.append(lvl)
 
+        for k, line in self.shield_events():
+            add(k, line, "WARN")
         for k in range(len(tr.time)):
             was = tr.present[k - 1] if k else np.zeros_like(tr.present[0])
             now = tr.present[k]
@@ -486,7 +534,12 @@ class _Writer:
                     "ERROR",
                 )
         if rows:
-            self.send("events", np.array(rows), rr.TextLog.columns(text=text, level=level))
+            order = np.argsort(rows, kind="stable")  # the shield's lines come first, then in time
+            self.send(
+                "events",
+                np.array(rows)[order],
+                rr.TextLog.columns(text=[text[j] for j in order], level=[level[j] for j in order]),
+            )
 
 
 def _write(
@@ -556,21 +609,25 @@ def record_comparison(
     scenario: ScenarioConfig | None = None,
     backend: str = "sumo",
     focus_agent: str | None = None,
+    shield: SafetyConfig | None = None,
 ) -> list[RecordingSummary]:
     """IDM and a learned policy (a :class:`QMIXPolicy` or its checkpoint) on the same scenario seed, in
     one ``.rrd`` under the roots ``idm`` and the policy's name: the roads one above the other, rewards
-    in the same plots, one time line. ``scenario`` defaults to the policy's preset."""
+    in the same plots, one time line. ``scenario`` defaults to the policy's preset; ``shield`` (a
+    :class:`~pamerge.config.SafetyConfig`) drives the learned policy under the safety shield (its root
+    is then ``<name>-shield``)."""
     seed, out = check_seed(seed), check_output(out)
     learned = policy if isinstance(policy, QMIXPolicy) else load_policy(policy)
     cfg = scenario or learned.preset.scenario
     check_fits(learned, cfg)
     check_focus(focus_agent, cfg.n_vehicles)
+    reward = learned.preset.reward
+    if shield is not None:
+        learned = shielded(learned, cfg, shield)
     traces = {}
     with terminate_raises():  # SIGTERM: each env is closed (SUMO's folder goes), no .rrd written
         for pol in (make_policy("idm"), learned):
-            env = MergeEnv(
-                cfg, learned.preset.reward, backend=backend, controller=pol.controller, seed=seed
-            )
+            env = MergeEnv(cfg, reward, backend=backend, controller=pol.controller, seed=seed)
             try:  # one at a time: libsumo runs one simulation per process
                 traces[pol.name] = trace_episode(pol, env, seed)
             finally:
