@@ -163,7 +163,9 @@ class EpsilonGreedyActor:
         self.learner, self.rng, self.epsilon = learner, rng, epsilon
         self.shield = shield
         self.stats = ShieldStats()
-        self._cache: tuple[Any, np.ndarray, Any] | None = None  # (state, allowed, check) of the last
+        self._cache: tuple[Any, np.ndarray, Any] | None = (
+            None  # (state, allowed, check) of the last
+        )
 
     def begin_episode(self) -> None:
         """Start a new episode's shield counts."""

@@ -199,7 +199,9 @@ def _focus_panels(
         if tr.q is not None or tr.wanted is not None
     ]
     speed += [
-        entity_path(r, "agents", focus, "wanted") for r, tr in traces.items() if tr.wanted is not None
+        entity_path(r, "agents", focus, "wanted")
+        for r, tr in traces.items()
+        if tr.wanted is not None
     ]
     panels.append(rrb.TimeSeriesView(name=f"speed m/s, command m/s² ({focus})", contents=speed))
     return panels

@@ -252,7 +252,9 @@ def trace_episode(policy: Policy, env: MergeEnv, seed: int) -> EpisodeTrace:
             if stack["front_att"] is not None
             else None
         ),
-        wanted=stack["wanted"] if stack["wanted"] is not None and len(stack["wanted"]) == k else None,
+        wanted=stack["wanted"]
+        if stack["wanted"] is not None and len(stack["wanted"]) == k
+        else None,
         fallback=(
             stack["fallback"]
             if stack["fallback"] is not None and len(stack["fallback"]) == k
