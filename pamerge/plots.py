@@ -282,6 +282,8 @@ def summary_table(
         "collision_free",
         "arrivals",
         "waiting_time",
+        "shield_intervention_rate",
+        "shield_fallbacks",
     ),
     digits: int = 2,
 ) -> str:

@@ -75,14 +75,17 @@ def test_cli_evaluate_shield_on_highway_native_and_criteria(tmp_path: Path, caps
     res = json.loads(out.read_text())
     assert res["config"]["backend"] == "highway-native"
     assert SHIELD_KEYS <= set(res["episodes"]["random"][0])
+    assert "shield_intervention_rate" in capsys.readouterr().out  # the printed table shows it
     assert main([*args, "--shield", "--criteria", "overlap", "mingap", "--out", str(out)]) == 0
     row = json.loads(out.read_text())["episodes"]["random"][0]
     assert SHIELD_KEYS <= set(row) and "collisions_mingap" in row
+    capsys.readouterr()
     # --shield off: the preset's safety section is off even for a policy whose preset had it on
     assert main([*args, "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["config"]["preset"]["safety"]["enabled"] is False
     assert not SHIELD_KEYS & set(res["episodes"]["random"][0])
+    assert "shield_" not in capsys.readouterr().out
 
 
 # -- the decision a shielded policy returns, and recordings -----------------------------------------
