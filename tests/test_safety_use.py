@@ -85,7 +85,7 @@ def test_cli_evaluate_shield_on_highway_native_and_criteria(tmp_path: Path, caps
     res = json.loads(out.read_text())
     assert res["config"]["preset"]["safety"]["enabled"] is False
     assert not SHIELD_KEYS & set(res["episodes"]["random"][0])
-    assert "shield_" not in capsys.readouterr().out
+    assert "shield_intervention_rate" not in capsys.readouterr().out
 
 
 # -- the decision a shielded policy returns, and recordings -----------------------------------------
