@@ -356,7 +356,8 @@ class QMixLearner:
             q_next_o = (
                 agent_q(self.agent, next_obs, next_alive) if self.train_cfg.double_q else None
             )
-            allowed = None if batch.next_allowed is None else torch.from_numpy(batch.next_allowed)
+            allowed = getattr(batch, "next_allowed", None)  # a MaskedBatch's: the shield's actions
+            allowed = None if allowed is None else torch.from_numpy(allowed)
             next_tot = self.target_mixer(
                 greedy_q(q_next_t, q_next_o, allowed), next_obs.reshape(b, -1), next_alive
             )

@@ -27,7 +27,7 @@ from pamerge.state import SlotState
 if TYPE_CHECKING:
     from pamerge.runner import Step
 
-__all__ = ["ReplayBuffer", "Batch", "index_dtype"]
+__all__ = ["ReplayBuffer", "Batch", "MaskedBatch", "index_dtype"]
 
 
 @dataclass
@@ -41,7 +41,13 @@ class Batch:
     done: np.ndarray  # (B,) float32: 1 where the episode ended (no bootstrap)
     next_obs: np.ndarray  # (B, N, obs_dim) float32
     next_alive: np.ndarray  # (B, N) bool: agents still in the network after the step
-    next_allowed: np.ndarray | None = None  # (B, N, A) bool: the shield's actions in the next state
+
+
+@dataclass
+class MaskedBatch(Batch):
+    """A :class:`Batch` from a buffer with the safety shield's masks (``masks=True``)."""
+
+    next_allowed: np.ndarray  # (B, N, A) bool: the actions the shield allows in the next state
 
 
 def index_dtype(count: int) -> np.dtype:
@@ -190,13 +196,14 @@ class ReplayBuffer:
         return information_states(self._windows(idx), nbr[..., 0], nbr[..., 1])
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        """``batch_size`` transitions drawn uniformly with replacement."""
+        """``batch_size`` transitions drawn uniformly with replacement (a :class:`MaskedBatch` from a buffer
+        with ``masks``)."""
         candidates = np.flatnonzero(self._has_next[: self.size])
         if candidates.size == 0:
             raise ValueError("the replay holds no complete transition yet")
         idx = candidates[rng.integers(0, candidates.size, size=batch_size)]
         nxt = (idx + 1) % self.capacity
-        return Batch(
+        fields = dict(
             obs=self.observations(idx),
             actions=self.actions[idx].astype(np.int64),
             alive=self.alive[idx],
@@ -204,8 +211,10 @@ class ReplayBuffer:
             done=self.done[idx].astype(np.float32),
             next_obs=self.observations(nxt),
             next_alive=self.alive[nxt],
-            next_allowed=self.allowed_actions(nxt) if self.masks else None,
         )
+        if self.masks:
+            return MaskedBatch(**fields, next_allowed=self.allowed_actions(nxt))
+        return Batch(**fields)
 
     def allowed_actions(self, idx: np.ndarray) -> np.ndarray:
         """``(B, N, A)`` bool: the shield's allowed actions stored with records ``idx`` (``masks`` only)."""

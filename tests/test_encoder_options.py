@@ -258,7 +258,7 @@ def test_apply_overrides_parses_by_field_type() -> None:
         ("model", "expected SECTION.FIELD=VALUE"),
         (
             "mdl.d_model=8",
-            "unknown section 'mdl'; choose one of ['scenario', 'reward', 'model', 'train']",
+            "unknown section 'mdl'; choose one of ['scenario', 'reward', 'model', 'train', 'safety']",
         ),
         ("model.width=8", "ModelConfig has no field 'width'; its fields: ['d_model'"),
         ("model.d_model=wide", "--set model.d_model='wide' is invalid: expected an integer"),

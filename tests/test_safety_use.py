@@ -199,9 +199,9 @@ def test_masked_loss_uses_the_next_states_allowed_actions() -> None:
     learner = QMixLearner(sc, FAST.model, FAST.train, attention=True)
     rng = np.random.default_rng(0)
     b, n, d, a = 6, sc.n_vehicles, sc.obs_dim, sc.n_actions
-    from pamerge.replay import Batch
+    from pamerge.replay import Batch, MaskedBatch
 
-    batch = Batch(
+    batch = MaskedBatch(
         obs=rng.normal(size=(b, n, d)).astype(np.float32),
         actions=rng.integers(0, a, size=(b, n)),
         alive=np.ones((b, n), bool),
@@ -227,7 +227,8 @@ def test_masked_loss_uses_the_next_states_allowed_actions() -> None:
             q.squeeze(-1), torch.from_numpy(batch.obs).reshape(b, -1), torch.ones(b, n, dtype=bool)
         )
         torch.testing.assert_close(masked, ((y - q_tot) ** 2).mean())
-        assert not torch.isclose(masked, learner.loss(replace(batch, next_allowed=None)))
+        plain = Batch(**{f: getattr(batch, f) for f in Batch.__dataclass_fields__})
+        assert not torch.isclose(masked, learner.loss(plain))
 
 
 def test_epsilon_greedy_draws_and_exploits_among_allowed_actions() -> None:
@@ -279,7 +280,7 @@ def test_replay_stores_the_allowed_actions_as_bits(tmp_path: Path) -> None:
     assert not buf.allowed_actions(idx + 1).all()  # the shield ruled actions out
     batch = buf.sample(32, np.random.default_rng(0))
     assert batch.next_allowed.shape == (32, sc.n_vehicles, sc.n_actions)
-    assert plain.sample(32, np.random.default_rng(0)).next_allowed is None
+    assert not hasattr(plain.sample(32, np.random.default_rng(0)), "next_allowed")
     buf.save(tmp_path / "r.npz")
     back = ReplayBuffer.load(tmp_path / "r.npz")
     assert back.masks and np.array_equal(back.allowed[: back.size], buf.allowed[: buf.size])
