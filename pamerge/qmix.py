@@ -236,11 +236,18 @@ def _alive_rows(obs: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _loss_inputs(batch: Batch, reward_scale: float) -> tuple[Tensor, ...]:
     """``batch`` as the tensors :meth:`QMixLearner._loss` reads: the alive agents' rows ``(M, O)``, their
     actions ``(M,)`` and flat slot numbers ``(M,)`` (:func:`_alive_rows`); the next state's alive agents'
-    rows and slots (``M'``); the global states ``(B, N O)``; the scaled rewards and the done flags ``(B,)``."""
+    rows and slots (``M'``); the global states ``(B, N O)``; the scaled rewards and the done flags ``(B,)``;
+    and for a :class:`~pamerge.replay.MaskedBatch` the next state's allowed actions of those rows
+    ``(M', A)`` (the safety shield's; every action allowed in a spare row), else nothing."""
     b, n, o = batch.obs.shape
     rows, slots = _alive_rows(batch.obs, batch.alive)
     next_rows, next_slots = _alive_rows(batch.next_obs, batch.next_alive)
     actions = np.append(np.maximum(batch.actions.reshape(-1), 0), 0)[slots]  # (M,), spare slot: 0
+    allowed = getattr(batch, "next_allowed", None)  # (B, N, A) bool, a MaskedBatch's
+    masks: tuple[Tensor, ...] = ()
+    if allowed is not None:
+        flat = np.concatenate([allowed.reshape(b * n, -1), np.ones((1, allowed.shape[-1]), bool)])
+        masks = (torch.from_numpy(flat[next_slots]),)  # (M', A); slot B N: the spare row
     return (
         torch.from_numpy(rows),
         torch.from_numpy(actions.astype(np.int64)),
@@ -251,6 +258,7 @@ def _loss_inputs(batch: Batch, reward_scale: float) -> tuple[Tensor, ...]:
         torch.from_numpy(batch.next_obs.reshape(b, n * o)),
         torch.from_numpy(batch.reward * np.float32(reward_scale)),
         torch.from_numpy(batch.done),
+        *masks,
     )
 
 
@@ -390,8 +398,10 @@ class QMixLearner:
         next_state: Tensor,
         reward: Tensor,
         done: Tensor,
+        next_allowed: Tensor | None = None,
     ) -> Tensor:
-        """:meth:`loss` on tensors (see :func:`_loss_inputs`)."""
+        """:meth:`loss` on tensors (see :func:`_loss_inputs`); ``next_allowed`` ``(M', A)`` restricts the
+        next state's max (and double-Q argmax) to the shield's actions."""
         b, n = state.shape[0], self.mixer.n_agents
 
         def slot_values(values: Tensor, where: Tensor) -> Tensor:
@@ -403,7 +413,7 @@ class QMixLearner:
         with torch.no_grad():
             q_next_t = self._values(self.target_agent, next_rows)  # (M', A)
             q_next_o = self._values(self.agent, next_rows) if self.train_cfg.double_q else None
-            next_q = slot_values(greedy_q(q_next_t, q_next_o), next_slots)  # (B, N)
+            next_q = slot_values(greedy_q(q_next_t, q_next_o, next_allowed), next_slots)  # (B, N)
             y = td_target(reward, done, self.target_mixer(next_q, next_state), self.train_cfg.gamma)
         return qmix_loss(q_tot, y)
 

@@ -227,6 +227,7 @@ def test_masked_loss_uses_the_next_states_allowed_actions() -> None:
             q.squeeze(-1), torch.from_numpy(batch.obs).reshape(b, -1), torch.ones(b, n, dtype=bool)
         )
         torch.testing.assert_close(masked, ((y - q_tot) ** 2).mean())
+        torch.testing.assert_close(masked, learner.reference_loss(batch))  # the fast path masks too
         plain = Batch(**{f: getattr(batch, f) for f in Batch.__dataclass_fields__})
         assert not torch.isclose(masked, learner.loss(plain))
 
