@@ -38,6 +38,7 @@ __all__ = [
     "TrainConfig",
     "SafetyConfig",
     "SHIELD_REPLACEMENTS",
+    "TD_LOSSES",
     "Preset",
     "PRESET_SECTIONS",
     "PRESETS",
@@ -50,6 +51,9 @@ ACCELERATIONS: tuple[float, ...] = (-6.0, -3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 
 #: Simulators that can run the merge: SUMO, highway-env mirroring SUMO's dynamics ("highway"), and
 #: highway-env with its own dynamics ("highway-native", pamerge.highway.native).
 BACKENDS: tuple[str, ...] = ("sumo", "highway", "highway-native")
+
+#: TD losses of ``TrainConfig.td_loss``: the paper's squared error, or Huber's (:func:`pamerge.qmix.qmix_loss`).
+TD_LOSSES: tuple[str, ...] = ("mse", "huber")
 
 #: What counts as a collision (``ScenarioConfig.collision_criterion``): "overlap", the vehicles' bodies
 #: touch (SUMO ``--collision.mingap-factor 0``); "mingap", SUMO's default (factor -1): a gap below a
@@ -407,7 +411,12 @@ class TrainConfig:
     eps_decay: float = 0.99
     """Per-episode multiplicative decay of epsilon (paper: 0.99)."""
     target_update_episodes: int = 4
-    """Copy the online networks into the target networks every this many episodes (paper: 4)."""
+    """Copy the online networks into the target networks every this many episodes (paper: 4); not used
+    when ``target_update_updates`` is set."""
+    target_update_updates: int = 0
+    """Copy the online networks into the target networks every this many gradient updates instead (0 =
+    every ``target_update_episodes`` episodes, the paper): a refresh period that does not stretch with
+    the episode length (the paper's ``K`` counts episodes)."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (paper: 1e6)."""
     update_every: int = 4
@@ -418,6 +427,13 @@ class TrainConfig:
     """Use double-Q targets (online argmax, target evaluation) instead of the paper's max."""
     grad_clip: float = 10.0
     """Clip the gradient norm to this value; 0 disables clipping."""
+    td_loss: str = "mse"
+    """The TD loss: ``"mse"`` (the paper's squared error, eq. (7)) or ``"huber"`` (squared below
+    ``huber_delta``, linear above it: a large TD error pulls with a bounded gradient); see
+    :data:`TD_LOSSES`."""
+    huber_delta: float = 1.0
+    """Where the Huber loss turns from squared to linear, in loss units (rewards x ``reward_scale``);
+    used with ``td_loss = "huber"`` only."""
     checkpoint_every: int = 10
     """Write a checkpoint every this many episodes (and at the end)."""
     validate_every: int = 10
@@ -425,6 +441,9 @@ class TrainConfig:
     :mod:`pamerge.validation` (the paper has no validation; it decides ``best.pt``)."""
     validation_episodes: int = 5
     """Validation scenarios per check (0 disables validation and ``best.pt``)."""
+    snapshot_every: int = 0
+    """Keep the greedy weights every this many episodes as ``snapshots/ep<NNNN>.pt`` (a policy file, as
+    ``policy.pt``), for ``pamerge diagnose`` to evaluate on held-out scenarios; 0 = none."""
     reward_scale: float = 1.0
     """Multiply rewards by this inside the loss only (the paper's r(t) is ~10-30 per step; 1 = paper)."""
     compile: bool = False
@@ -446,6 +465,11 @@ class TrainConfig:
         ):
             _integer(self, name, 1)
         _integer(self, "learning_starts", 0)
+        _integer(self, "target_update_updates", 0)
+        _integer(self, "snapshot_every", 0)
+        if self.td_loss not in TD_LOSSES:
+            _fail(self, "td_loss", self.td_loss, f"choose one of {list(TD_LOSSES)}")
+        _positive(self, "huber_delta")
         if self.buffer_size <= max(self.learning_starts, 1):  # it holds buffer_size - 1 transitions
             _fail(
                 self,

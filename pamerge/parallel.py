@@ -187,6 +187,7 @@ def _learner_main(
                     episode,
                     losses,
                     {"agent": learner.agent.state_dict(), "mixer": learner.mixer.state_dict()},
+                    learner.take_stats(),  # the updates' diagnostics, for metrics.csv
                 )
             )
     except (KeyboardInterrupt, EOFError, BrokenPipeError):
@@ -358,10 +359,10 @@ def train_parallel(
             # -- sync: take the weights of the finished updates, hand over the episode just acted -----
             validate_done = None
             if inflight is not None:
-                episode, losses, weights = proc.receive("learned")
+                episode, losses, weights, stats = proc.receive("learned")
                 learner.agent.load_state_dict(weights["agent"])
                 learner.mixer.load_state_dict(weights["mixer"])
-                rows.append(with_updates(inflight, losses))
+                rows.append(with_updates(inflight, losses, stats))
                 write_metrics(out, rows)
                 inflight = None
                 if validator.due(episode + 1):

@@ -6,6 +6,15 @@
 * loss ``L(θ) = 1/B Σ_m (y(m) - Q_tot(o(m), a(m); θ))²``;
 * ε-greedy with ``ε_e = max(ε_min, ε_0 · decay^e)`` for episode ``e``; targets copied every K episodes.
 
+Two settling options beside the paper's (``TrainConfig``): a Huber TD loss (``td_loss = "huber"``) and a
+target refresh counted in updates (``target_update_updates``), which :meth:`QMixLearner.update` does
+itself (:func:`target_update_due` is then never due).
+
+Each update also keeps its statistics (:data:`UPDATE_STATS`: TD error, ``Q_tot`` and its target, gradient
+norm, whether it was clipped, the sampled transitions' age), from tensors the update has anyway and with
+one synchronisation per update (the loss's); :meth:`QMixLearner.take_stats` hands over those of the
+updates since the last call, per episode, for ``metrics.csv`` (:func:`pamerge.run_folder.with_updates`).
+
 Absent agents are masked everywhere: they take no action, their Q is excluded from the mixer, and
 they contribute nothing to the max over next actions.
 
@@ -49,7 +58,16 @@ __all__ = [
     "QMixLearner",
     "TrainingDiverged",
     "CompiledValues",
+    "UPDATE_STATS",
 ]
+
+UPDATE_STATS = ("td_error", "q_tot", "q_target", "grad_norm", "clipped", "replay_age")
+"""What :meth:`QMixLearner.update` keeps of each update, in this order (means over the batch ``B``):
+``td_error`` = mean ``|y - Q_tot|`` in loss units (rewards x ``reward_scale``); ``q_tot`` = mean online
+``Q_tot(s, a)`` of the sampled transitions; ``q_target`` = mean TD target ``y``; ``grad_norm`` = the
+gradient's global L2 norm before clipping; ``clipped`` = 1 if clipping scaled it down, else 0;
+``replay_age`` = mean age of the sampled transitions in episodes, counted back from the newest episode
+in the replay (NaN for a batch without :attr:`Batch.age <pamerge.replay.Batch.age>`)."""
 
 
 def epsilon(episode: int, cfg: TrainConfig) -> float:
@@ -68,7 +86,10 @@ def learning_rate(episode: int, cfg: TrainConfig, episodes: int | None = None) -
 
 
 def target_update_due(episode: int, cfg: TrainConfig) -> bool:
-    """True after episode ``episode`` (0-based) when the target networks are to be refreshed."""
+    """True after episode ``episode`` (0-based) when the target networks are to be refreshed; never with
+    ``cfg.target_update_updates`` (then :meth:`QMixLearner.update` refreshes them, counting updates)."""
+    if cfg.target_update_updates > 0:
+        return False
     return (episode + 1) % cfg.target_update_episodes == 0
 
 
@@ -89,8 +110,14 @@ def td_target(reward: Tensor, done: Tensor, next_q_tot: Tensor, gamma: float) ->
     return reward + gamma * (1.0 - done) * next_q_tot
 
 
-def qmix_loss(q_tot: Tensor, target: Tensor) -> Tensor:
-    """Mean squared TD error over the batch; the target carries no gradient."""
+def qmix_loss(q_tot: Tensor, target: Tensor, kind: str = "mse", delta: float = 1.0) -> Tensor:
+    """The TD loss over the batch (``(B,)`` -> scalar); the target carries no gradient.
+
+    ``kind="mse"``: the mean squared TD error (the paper's eq. (7)); ``"huber"``: the mean Huber loss of
+    the TD error with threshold ``delta`` (``δ²/2`` below it, ``delta (|δ| - delta/2)`` above; torch's
+    ``huber_loss``), whose gradient is bounded by ``delta`` per transition."""
+    if kind == "huber":
+        return torch.nn.functional.huber_loss(q_tot, target.detach(), delta=delta)
     return ((target.detach() - q_tot) ** 2).mean()
 
 
@@ -325,6 +352,8 @@ class QMixLearner:
         )
         # How the utility networks are evaluated in the loss: compiled (TrainConfig.compile) or eagerly.
         self._values: Any = CompiledValues() if train.compile else _network_values
+        self.n_updates = 0  # gradient updates done (the refresh of target_update_updates counts them)
+        self._stats: list[tuple[float, ...]] = []  # one UPDATE_STATS tuple per update since take_stats
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``), through
@@ -375,7 +404,12 @@ class QMixLearner:
                 next_tot,
                 self.train_cfg.gamma,
             )
-        return qmix_loss(q_tot, y)
+        return self._td_loss(q_tot, y)
+
+    def _td_loss(self, q_tot: Tensor, target: Tensor) -> Tensor:
+        """The configured TD loss (``TrainConfig.td_loss``, :func:`qmix_loss`) of ``(B,)`` values."""
+        tc = self.train_cfg
+        return qmix_loss(q_tot, target, tc.td_loss, tc.huber_delta)
 
     def loss(self, batch: Batch, reward_scale: float = 1.0) -> Tensor:
         """The QMIX loss on ``batch`` (differentiable w.r.t. the online networks).
@@ -387,7 +421,11 @@ class QMixLearner:
         """
         return self._loss(*_loss_inputs(batch, reward_scale))
 
-    def _loss(
+    def _loss(self, *inputs: Tensor) -> Tensor:
+        """:meth:`loss` on tensors (see :func:`_loss_inputs` and :meth:`_terms`)."""
+        return self._td_loss(*self._terms(*inputs))
+
+    def _terms(
         self,
         rows: Tensor,
         actions: Tensor,
@@ -399,8 +437,9 @@ class QMixLearner:
         reward: Tensor,
         done: Tensor,
         next_allowed: Tensor | None = None,
-    ) -> Tensor:
-        """:meth:`loss` on tensors (see :func:`_loss_inputs`); ``next_allowed`` ``(M', A)`` restricts the
+    ) -> tuple[Tensor, Tensor]:
+        """The online ``Q_tot(s, a)`` ``(B,)`` (differentiable) and the TD target ``y`` ``(B,)`` (no
+        gradient) of the tensors of :func:`_loss_inputs`; ``next_allowed`` ``(M', A)`` restricts the
         next state's max (and double-Q argmax) to the shield's actions."""
         b, n = state.shape[0], self.mixer.n_agents
 
@@ -415,21 +454,28 @@ class QMixLearner:
             q_next_o = self._values(self.agent, next_rows) if self.train_cfg.double_q else None
             next_q = slot_values(greedy_q(q_next_t, q_next_o, next_allowed), next_slots)  # (B, N)
             y = td_target(reward, done, self.target_mixer(next_q, next_state), self.train_cfg.gamma)
-        return qmix_loss(q_tot, y)
+        return q_tot, y
 
     def update(self, batch: Batch, reward_scale: float = 1.0) -> float:
-        """One AdamW step on ``batch``; returns the loss (NaN is returned, not raised)."""
+        """One AdamW step on ``batch``; returns the loss (NaN is returned, not raised).
+
+        Keeps the update's :data:`UPDATE_STATS` (:meth:`take_stats`) and, with
+        ``TrainConfig.target_update_updates``, refreshes the targets after every that many updates."""
         inputs = _loss_inputs(batch, reward_scale)
+        age = getattr(batch, "age", None)  # (B,) episodes, set by ReplayBuffer.sample
+        age_mean = float(np.mean(age)) if age is not None and len(age) else float("nan")
         if not isinstance(self._values, CompiledValues) or self._values.failed:
-            return self._step(self._loss(*inputs))
+            return self._step(*self._terms(*inputs), age_mean)
         try:  # a compiled backward is built at its first call, so compiling can fail here too
-            return self._step(self._loss(*inputs))
+            return self._step(*self._terms(*inputs), age_mean)
         except Exception as err:
             self._values.fall_back(err)
-            return self._step(self._loss(*inputs))
+            return self._step(*self._terms(*inputs), age_mean)
 
-    def _step(self, loss: Tensor) -> float:
-        """Backpropagate ``loss``, clip, and step the optimiser; returns the loss."""
+    def _step(self, q_tot: Tensor, y: Tensor, age: float = float("nan")) -> float:
+        """Backpropagate the TD loss of ``q_tot`` and ``y`` ``(B,)``, clip, and step the optimiser; keep
+        the update's statistics; returns the loss."""
+        loss = self._td_loss(q_tot, y)
         if not torch.isfinite(loss):
             return float("nan")
         self.optimizer.zero_grad(set_to_none=True)
@@ -437,10 +483,32 @@ class QMixLearner:
         for p in self.params:  # K's biases: a softmax ignores them, so their gradient is exactly 0
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
-        if self.train_cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.params, self.train_cfg.grad_clip)
+        clip = self.train_cfg.grad_clip
+        if clip > 0:  # the norm before clipping, which clip_grad_norm_ computes anyway
+            norm = torch.nn.utils.clip_grad_norm_(self.params, clip)
+        else:
+            norm = torch.nn.utils.get_total_norm([p.grad for p in self.params])
         self.optimizer.step()
-        return float(loss.detach())
+        with torch.no_grad():  # one tensor, so that reading the statistics is the loss's one sync
+            stats = torch.stack([loss.detach(), (y - q_tot).abs().mean(), q_tot.mean(), y.mean(), norm])
+        value, td, q, target, grad = stats.tolist()
+        # clip_grad_norm_ scales by max_norm / (norm + 1e-6) where that is below 1
+        self._stats.append((td, q, target, grad, float(clip > 0 and grad + 1e-6 > clip), age))
+        self.n_updates += 1
+        every = self.train_cfg.target_update_updates
+        if every > 0 and self.n_updates % every == 0:
+            self.update_target()
+        return value
+
+    def take_stats(self) -> dict[str, float]:
+        """The statistics of the updates since the last call, and clear them: ``lr`` (the learning
+        rate now) and the mean of each of :data:`UPDATE_STATS` over those updates (``clipped``: the share
+        of them clipped), NaN for none; the ``metrics.csv`` diagnostics
+        (:data:`pamerge.run_folder.DIAGNOSTIC_COLUMNS`)."""
+        means = np.mean(self._stats, axis=0) if self._stats else np.full(len(UPDATE_STATS), np.nan)
+        self._stats = []
+        lr = float(self.optimizer.param_groups[0]["lr"])
+        return {"lr": lr, **{k: float(v) for k, v in zip(UPDATE_STATS, means)}}
 
     # -- (de)serialisation -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, dict]:
@@ -451,6 +519,7 @@ class QMixLearner:
             "target_agent": self.target_agent.state_dict(),
             "target_mixer": self.target_mixer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "updates": self.n_updates,
         }
 
     def load_state_dict(self, state: dict[str, dict]) -> None:
@@ -462,6 +531,7 @@ class QMixLearner:
             self.target_mixer.load_state_dict(state.get("target_mixer", state["mixer"]))
             if "optimizer" in state:
                 self.optimizer.load_state_dict(state["optimizer"])
+            self.n_updates = int(state.get("updates", 0))  # absent in checkpoints of older pamerge
         except (RuntimeError, KeyError) as err:
             raise ValueError(
                 f"the checkpoint does not fit this configuration/algorithm: {err}"

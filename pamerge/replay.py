@@ -42,6 +42,10 @@ class Batch:
     next_obs: np.ndarray  # (B, N, obs_dim) float32
     next_alive: np.ndarray  # (B, N) bool: agents still in the network after the step
 
+    # Not a field (a Batch built by hand needs none): (B,) int, episodes between each sampled transition
+    # and the newest episode in the replay, set by ReplayBuffer.sample; QMixLearner.update logs its mean.
+    age = None
+
 
 @dataclass
 class MaskedBatch(Batch):
@@ -213,8 +217,11 @@ class ReplayBuffer:
             next_alive=self.alive[nxt],
         )
         if self.masks:
-            return MaskedBatch(**fields, next_allowed=self.allowed_actions(nxt))
-        return Batch(**fields)
+            batch: Batch = MaskedBatch(**fields, next_allowed=self.allowed_actions(nxt))
+        else:
+            batch = Batch(**fields)
+        batch.age = self.episode[(self.pos - 1) % self.capacity] - self.episode[idx]  # (B,)
+        return batch
 
     def allowed_actions(self, idx: np.ndarray) -> np.ndarray:
         """``(B, N, A)`` bool: the shield's allowed actions stored with records ``idx`` (``masks`` only)."""

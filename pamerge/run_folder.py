@@ -7,12 +7,15 @@ file                        what
 ==========================  ==========================================================================
 ``config.json``             the run configuration (:class:`RunConfig`: preset, algo, seed, backend and,
                             for a two-process run, ``"schedule": "parallel"``), written at the start
-``metrics.csv``             one row per training episode (:data:`METRICS_COLUMNS`)
+``metrics.csv``             one row per training episode (:data:`METRICS_COLUMNS`, then
+                            :data:`DIAGNOSTIC_COLUMNS`)
 ``validation.csv``          one row per validation check (:data:`VALIDATION_COLUMNS`)
 ``checkpoint.pt``           the latest resumable state (:func:`checkpoint_payload`) ...
 ``replay-e<k>.npz``         ... and the replay memory it names, both written atomically
 ``best.pt``                 the policy of the best validation check so far (:func:`policy_payload`)
 ``policy.pt``               the final policy, written at the end
+``snapshots/ep<NNNN>.pt``   with ``train.snapshot_every``: the greedy policy after episode NNNN
+                            (:func:`snapshot_name`; the same payload as ``policy.pt``)
 ``.lock``                   the pid, host and start of the training writing the folder, while it runs
 ==========================  ==========================================================================
 
@@ -64,6 +67,10 @@ __all__ = [
     "SCHEDULES",
     "METRICS_COLUMNS",
     "SHIELD_COLUMNS",
+    "DIAGNOSTIC_COLUMNS",
+    "SNAPSHOTS",
+    "snapshot_name",
+    "snapshots",
     "VALIDATION_COLUMNS",
     "Difference",
     "RunConfig",
@@ -114,6 +121,25 @@ METRICS_COLUMNS = (
 """Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
 for VQMIX and for an encoder no decision of the episode used; ``wall_time`` in s since the run began."""
 
+DIAGNOSTIC_COLUMNS = (
+    "lr",
+    "td_error",
+    "q_tot",
+    "q_target",
+    "grad_norm",
+    "clipped",
+    "replay_age",
+)
+"""The learner's diagnostics of each episode's updates (:meth:`QMixLearner.take_stats
+<pamerge.qmix.QMixLearner.take_stats>`), after :data:`METRICS_COLUMNS` in ``metrics.csv``: ``lr`` = the
+learning rate of the episode's updates; means over the updates of ``td_error`` = ``|y - Q_tot(s, a)|``
+(the TD error in loss units: rewards x ``reward_scale``), ``q_tot`` = the online ``Q_tot(s, a)`` of the
+sampled transitions, ``q_target`` = their TD target ``y`` (``q_tot`` far from ``q_target``, or both
+growing without bound, is a value estimate running away), ``grad_norm`` = the gradient norm before
+clipping, ``clipped`` = the share of updates whose gradient was clipped (``train.grad_clip``),
+``replay_age`` = the sampled transitions' age in episodes. NaN for an episode without updates; empty in
+the rows of a run folder written before pamerge logged them (read back as NaN)."""
+
 SHIELD_COLUMNS = ("shield_intervention_rate", "shield_fallbacks")
 """The columns ``metrics.csv`` gains in a run trained with the safety shield (``pamerge train --shield``):
 the share of the episode's agent decisions whose greedy action the shield ruled out, and the decisions
@@ -134,6 +160,25 @@ VALIDATION_COLUMNS = (
 )
 """Columns of ``validation.csv``: ``episode`` = training episodes done; the metrics are means over the
 validation scenarios; ``seconds`` = wall time of the check."""
+
+
+SNAPSHOTS = "snapshots"
+"""The folder of a run's snapshots (``train.snapshot_every``)."""
+
+
+def snapshot_name(episode: int) -> str:
+    """The snapshot file of the greedy policy after ``episode`` episodes, inside :data:`SNAPSHOTS`."""
+    return f"ep{episode:04d}.pt"
+
+
+def snapshots(folder: Path | str) -> list[tuple[int, Path]]:
+    """A run folder's snapshots as ``(episodes done, path)``, by episode (``[]`` for none)."""
+    found = []
+    for path in (Path(folder) / SNAPSHOTS).glob("ep*.pt"):
+        digits = path.stem[2:]
+        if digits.isdigit():
+            found.append((int(digits), path))
+    return sorted(found)
 
 
 def replay_name(episode: int) -> str:
@@ -347,10 +392,12 @@ def read_validation(folder: Path | str) -> dict[str, np.ndarray] | None:
 
 
 def write_metrics(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write ``folder/metrics.csv`` (atomically); a run with the safety shield also gets
-    :data:`SHIELD_COLUMNS`."""
+    """Write ``folder/metrics.csv`` (atomically): :data:`METRICS_COLUMNS`, :data:`DIAGNOSTIC_COLUMNS`
+    (empty in rows without them: a resumed run of an older pamerge) and, for a run with the safety
+    shield, :data:`SHIELD_COLUMNS`."""
     shield = bool(rows) and SHIELD_COLUMNS[0] in rows[0]
-    write_csv(Path(folder) / METRICS, METRICS_COLUMNS + (SHIELD_COLUMNS if shield else ()), rows)
+    columns = METRICS_COLUMNS + DIAGNOSTIC_COLUMNS + (SHIELD_COLUMNS if shield else ())
+    write_csv(Path(folder) / METRICS, columns, rows)
 
 
 def write_validation(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
@@ -379,12 +426,19 @@ def episode_row(
     }
 
 
-def with_updates(row: Mapping[str, Any], losses: Sequence[float]) -> dict[str, Any]:
-    """``row`` with the episode's updates: their mean ``loss`` (NaN for none) and their number."""
+def with_updates(
+    row: Mapping[str, Any],
+    losses: Sequence[float],
+    stats: Mapping[str, float] | None = None,
+) -> dict[str, Any]:
+    """``row`` with the episode's updates: their mean ``loss`` (NaN for none), their number and, from
+    ``stats`` (:meth:`QMixLearner.take_stats <pamerge.qmix.QMixLearner.take_stats>`), the
+    :data:`DIAGNOSTIC_COLUMNS`."""
     return {
         **row,
         "loss": float(np.mean(losses)) if losses else float("nan"),
         "updates": len(losses),
+        **{k: stats[k] for k in DIAGNOSTIC_COLUMNS if stats is not None and k in stats},
     }
 
 

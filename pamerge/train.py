@@ -269,7 +269,7 @@ def _train_sequential(
                 learner.update_target()
             m = env.episode_metrics()
             row = episode_row(ep, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
-            rows.append(with_updates(row | actor.shield_row(), losses))
+            rows.append(with_updates(row | actor.shield_row(), losses, learner.take_stats()))
             bar.set_postfix(
                 reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}"
             )

@@ -18,6 +18,10 @@ Whether a run *settled* is judged by :func:`settled` on its ``validation.csv`` (
 over the checks of the last 20% of training, the mean collisions per episode is at most 0.2 and no
 single check exceeds 0.4. With 5 validation scenarios a check is a coarse measure (steps of 0.2), so
 the rule asks for a low mean and no relapse, not for zero.
+
+With ``TrainConfig.snapshot_every`` the :class:`Validator` also keeps the greedy weights every that many
+episodes as a policy file in the run's ``snapshots/`` folder (:func:`pamerge.run_folder.snapshot_name`),
+so that ``pamerge diagnose`` can evaluate successive policies of one run on held-out scenarios.
 """
 
 from __future__ import annotations
@@ -34,10 +38,12 @@ from pamerge.decision import Policy
 from pamerge.env import MergeEnv
 from pamerge.run_folder import (
     BEST,
+    SNAPSHOTS,
     VALIDATION_COLUMNS,
     RunConfig,
     policy_payload,
     read_csv,
+    snapshot_name,
     write_csv,
     write_validation,
 )
@@ -135,7 +141,8 @@ def settled(
 
 class Validator:
     """The validation of one training run, for either schedule: :func:`validate` after the episodes
-    :meth:`due` says, one ``validation.csv`` row per check, and ``best.pt`` kept by :func:`better`.
+    :meth:`due` says, one ``validation.csv`` row per check, and ``best.pt`` kept by :func:`better`; and
+    the run's snapshots (``TrainConfig.snapshot_every``), taken at the same point of the loop.
 
     The greedy policy shares the learner's utility network (so a check sees the weights of now) and
     acts with ε = 0, drawing nothing from the run's generator: validating leaves the run unchanged.
@@ -163,6 +170,7 @@ class Validator:
         )
         self.seeds = validation_seeds(tc.validation_episodes)
         self.every, self.v_min = tc.validate_every, run.preset.scenario.v_min
+        self.snapshot_every = tc.snapshot_every
         self.rows: list[Mapping[str, Any]] = list(resumed.validation_rows) if resumed else []
         self.best: dict[str, Any] | None = resumed.best if resumed else None
         self.greedy = QMIXPolicy(learner.agent, run.algo, run.preset)  # puts the network in eval()
@@ -170,12 +178,30 @@ class Validator:
             self.greedy = shielded(self.greedy, run.preset.scenario, run.preset.safety)
         learner.agent.train()
 
-    def due(self, done: int) -> bool:
-        """Whether a check follows once ``done`` training episodes are done (and their updates)."""
+    def validation_due(self, done: int) -> bool:
+        """Whether a validation check follows once ``done`` training episodes are done."""
         return bool(self.seeds) and (done % self.every == 0 or done == self.total)
 
-    def check(self, done: int) -> dict[str, float]:
-        """Validate the weights of now after ``done`` episodes; write the row, and ``best.pt`` if better."""
+    def snapshot_due(self, done: int) -> bool:
+        """Whether a snapshot is kept once ``done`` training episodes are done."""
+        return self.snapshot_every > 0 and done % self.snapshot_every == 0
+
+    def due(self, done: int) -> bool:
+        """Whether a check (validation or snapshot) follows once ``done`` training episodes are done
+        (and their updates)."""
+        return self.validation_due(done) or self.snapshot_due(done)
+
+    def check(self, done: int) -> dict[str, float] | None:
+        """After ``done`` episodes: keep the snapshot if one is due, and validate the weights of now if
+        due (write the row, and ``best.pt`` if better); returns the row (None without a check)."""
+        if self.snapshot_due(done):
+            payload = policy_payload(
+                self.run, self.learner.agent, self.learner.mixer, done, "snapshot"
+            )
+            (self.folder / SNAPSHOTS).mkdir(exist_ok=True)
+            save_checkpoint(self.folder / SNAPSHOTS / snapshot_name(done), payload)
+        if not self.validation_due(done):
+            return None
         row = validate(self.env, self.greedy, self.seeds, done)
         self.learner.agent.train()
         self.rows.append(row)
