@@ -1,4 +1,5 @@
-"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``bench``.
+"""The ``pamerge`` command line: ``train``, ``evaluate``, ``record``, ``sweep``, ``demo``, ``diagnose``,
+``bench``.
 
 It parses the arguments and calls the library; the work and its checks live there (e.g. ``--resume``
 is checked by :func:`pamerge.train.train`, ``--set SECTION.FIELD=VALUE`` applied by
@@ -225,6 +226,29 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--eval-episodes", type=int, default=50)
     d.add_argument("--seed", type=int, default=0)
 
+    g = sub.add_parser(
+        "diagnose",
+        parents=[debug],
+        help="a run's learner diagnostics, and its snapshots evaluated on held-out scenarios",
+    )
+    g.add_argument(
+        "run", type=Path, metavar="RUN", help="a training run folder (pamerge train --out)"
+    )
+    g.add_argument(
+        "--episodes", type=int, default=50, help="held-out scenarios per snapshot (default 50)"
+    )
+    g.add_argument(
+        "--workers", type=int, default=1, help="subprocesses (libsumo runs one simulation each)"
+    )
+    g.add_argument(
+        "--out",
+        type=_path,
+        default=None,
+        help="the figure, a .png (default RUN/diagnosis.png); an .svg and a .json of the numbers "
+        "are written beside it",
+    )
+    g.add_argument("--no-progress", action="store_true")
+
     b = sub.add_parser("bench", parents=[debug], help="run a benchmark from benchmarks/")
     b.add_argument("which", choices=sorted(BENCHMARKS), nargs="?", default="env")
     b.add_argument("args", nargs=argparse.REMAINDER)
@@ -386,6 +410,35 @@ def _sweep(a: argparse.Namespace) -> None:
         print(f"[sweep] written to {a.out}: evaluation.json, summary.json, summary.md, seeds.png")
 
 
+def _diagnose(a: argparse.Namespace) -> None:
+    """``pamerge diagnose``: the figure and numbers of :func:`pamerge.diagnose.diagnose`."""
+    from pamerge.diagnose import diagnose
+
+    record = diagnose(
+        a.run, episodes=a.episodes, workers=a.workers, out=a.out, progress=not a.no_progress
+    )
+    if not record["held_out"]:
+        print(
+            f"{a.run} has no snapshots (train with --set train.snapshot_every=N): diagnostics only"
+        )
+    for h in record["held_out"]:
+        print(
+            f"after {h['episode']:>5} episodes: held-out collisions {h['collisions']:.3f} "
+            f"± {h['collisions_ci']:.3f}, collision-free {h['collision_free']:.0%}, "
+            f"speed {h['mean_speed']:.2f} m/s"
+        )
+    n = record["noise"]["collisions"]
+    if n["checks"]:
+        print(
+            f"collisions at {n['checks']} checks: validation SD {n['validation_sd']:.3f} "
+            f"({n['validation_scenarios']} scenarios), held-out SD {n['held_out_sd']:.3f} "
+            f"({n['held_out_scenarios']} scenarios), SD a {n['validation_scenarios']}-scenario check "
+            f"has by chance {n['noise_sd']:.3f}; {n['outside_band']} of {n['checks']} checks outside "
+            f"its 95% band"
+        )
+    print(f"written to {record['figure']} (.svg, .json beside it)")
+
+
 def _demo(a: argparse.Namespace) -> None:
     from pamerge.demo import demo
 
@@ -432,6 +485,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "record": _record,
         "sweep": _sweep,
         "demo": _demo,
+        "diagnose": _diagnose,
         "bench": _bench,
     }
     try:

@@ -352,8 +352,12 @@ class QMixLearner:
         )
         # How the utility networks are evaluated in the loss: compiled (TrainConfig.compile) or eagerly.
         self._values: Any = CompiledValues() if train.compile else _network_values
-        self.n_updates = 0  # gradient updates done (the refresh of target_update_updates counts them)
-        self._stats: list[tuple[float, ...]] = []  # one UPDATE_STATS tuple per update since take_stats
+        self.n_updates = (
+            0  # gradient updates done (the refresh of target_update_updates counts them)
+        )
+        self._stats: list[
+            tuple[float, ...]
+        ] = []  # one UPDATE_STATS tuple per update since take_stats
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Online action values ``(N, obs_dim) -> (N, A)`` (also fills ``agent.last_attention``), through
@@ -490,7 +494,9 @@ class QMixLearner:
             norm = torch.nn.utils.get_total_norm([p.grad for p in self.params])
         self.optimizer.step()
         with torch.no_grad():  # one tensor, so that reading the statistics is the loss's one sync
-            stats = torch.stack([loss.detach(), (y - q_tot).abs().mean(), q_tot.mean(), y.mean(), norm])
+            stats = torch.stack(
+                [loss.detach(), (y - q_tot).abs().mean(), q_tot.mean(), y.mean(), norm]
+            )
         value, td, q, target, grad = stats.tolist()
         # clip_grad_norm_ scales by max_norm / (norm + 1e-6) where that is below 1
         self._stats.append((td, q, target, grad, float(clip > 0 and grad + 1e-6 > clip), age))

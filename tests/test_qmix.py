@@ -317,3 +317,144 @@ def test_the_same_seed_gives_the_same_run(tmp_path, parallel: bool, compiled: bo
     first, second = _metrics(runs[0]), _metrics(runs[1])
     assert len(first) == 3 and any(float(r["loss"]) > 0 for r in first)
     assert first == second
+
+
+# -- the settling options and the update's diagnostics ----------------------------------------------
+def _terms(learner: QMixLearner, batch: Batch, reward_scale: float = 1.0):
+    """``(Q_tot, y)`` of ``batch`` through the loss's own path, no gradient kept."""
+    from pamerge.qmix import _loss_inputs
+
+    with torch.no_grad():
+        return learner._terms(*_loss_inputs(batch, reward_scale))
+
+
+def test_huber_td_loss_is_hubers_formula_and_mse_stays_the_default():
+    q, y = torch.tensor([0.0, 1.0, -2.0, 5.0]), torch.tensor([0.5, -2.0, -2.0, 0.0])
+    d, delta = (y - q).abs(), 1.5
+    by_hand = torch.where(d <= delta, 0.5 * d**2, delta * (d - 0.5 * delta)).mean()
+    assert qmix_loss(q, y, "huber", delta).item() == pytest.approx(by_hand.item())
+    assert qmix_loss(q, y).item() == pytest.approx((d**2).mean().item())
+    mse, huber = _learner(td_loss="mse"), _learner(td_loss="huber", huber_delta=0.5)
+    batch = _batch(mse)
+    q_tot, target = _terms(huber, batch)
+    want = torch.nn.functional.huber_loss(q_tot, target, delta=0.5)
+    assert huber.loss(batch).item() == pytest.approx(want.item(), rel=1e-6)
+    assert huber.reference_loss(batch).item() == pytest.approx(want.item(), rel=1e-5)
+    assert mse.loss(batch).item() == pytest.approx(((target - q_tot) ** 2).mean().item(), rel=1e-6)
+    assert (target - q_tot).abs().max() > 0.5  # so the two losses differ on this batch
+    assert huber.loss(batch).item() != pytest.approx(mse.loss(batch).item(), rel=1e-3)
+    # The update steps on the Huber loss: equal to stepping on torch's huber_loss by hand.
+    from pamerge.qmix import _loss_inputs
+
+    manual = _learner(td_loss="huber", huber_delta=0.5)
+    qt, yt = manual._terms(*_loss_inputs(batch, 1.0))
+    manual.optimizer.zero_grad()
+    torch.nn.functional.huber_loss(qt, yt.detach(), delta=0.5).backward()
+    torch.nn.utils.clip_grad_norm_(manual.params, manual.train_cfg.grad_clip)
+    for p in manual.params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    manual.optimizer.step()
+    huber.update(batch)
+    for a, b in zip(huber.params, manual.params):
+        torch.testing.assert_close(a, b)
+
+
+def test_target_refresh_counted_in_updates():
+    learner = _learner(target_update_updates=3)
+    cfg = learner.train_cfg
+    assert not any(target_update_due(e, cfg) for e in range(20))  # the episode refresh is off
+    default = TrainConfig()
+    assert [target_update_due(e, default) for e in range(8)] == [False, False, False, True] * 2
+    start = learner.target_agent.q_head[0].weight.clone()
+    for k in range(1, 7):
+        learner.update(_batch(learner, k))
+        same = torch.equal(learner.target_agent.q_head[0].weight, learner.agent.q_head[0].weight)
+        assert same == (k % 3 == 0), k  # refreshed after updates 3 and 6 only
+        if k < 3:
+            assert torch.equal(learner.target_agent.q_head[0].weight, start)
+    assert learner.n_updates == 6
+    # The count continues across a checkpoint, so a resumed run refreshes when the uninterrupted one does.
+    again = _learner(1, target_update_updates=3)
+    again.load_state_dict(learner.state_dict())
+    assert again.n_updates == 6
+    old = {k: v for k, v in learner.state_dict().items() if k != "updates"}  # an older checkpoint
+    again.load_state_dict(old)
+    assert again.n_updates == 0
+
+
+def test_update_statistics_are_the_updates_own_numbers():
+    from pamerge.qmix import UPDATE_STATS
+
+    learner = _learner(grad_clip=1e-3)  # every update clipped
+    twin = _learner(grad_clip=0.0)  # the same weights, never clipped
+    batch = _batch(learner)
+    batch.age = np.array([0, 1, 2, 5])
+    q_tot, target = _terms(learner, batch, 0.5)
+    learner.optimizer.zero_grad()
+    loss = learner.loss(batch, 0.5)
+    loss.backward()
+    norm = torch.sqrt(sum((p.grad**2).sum() for p in learner.params if p.grad is not None))
+    learner.optimizer.zero_grad(set_to_none=True)
+    value = learner.update(batch, 0.5)
+    twin.update(batch, 0.5)
+    assert value == pytest.approx(loss.item(), rel=1e-6)
+    stats = learner.take_stats()
+    assert list(stats) == ["lr", *UPDATE_STATS]
+    assert stats["lr"] == pytest.approx(1e-3)
+    assert stats["td_error"] == pytest.approx((target - q_tot).abs().mean().item(), rel=1e-5)
+    assert stats["q_tot"] == pytest.approx(q_tot.mean().item(), rel=1e-5)
+    assert stats["q_target"] == pytest.approx(target.mean().item(), rel=1e-5)
+    assert stats["grad_norm"] == pytest.approx(norm.item(), rel=1e-4)  # before clipping
+    assert stats["clipped"] == 1.0 and stats["replay_age"] == 2.0
+    unclipped = twin.take_stats()
+    assert unclipped["clipped"] == 0.0
+    assert unclipped["grad_norm"] == pytest.approx(norm.item(), rel=1e-4)  # clipping off: same norm
+    assert unclipped["replay_age"] == 2.0
+    # Taken means cleared: none since, NaN; the mean over several updates otherwise.
+    assert all(np.isnan(v) for k, v in learner.take_stats().items() if k != "lr")
+    learner.set_lr(2e-4)
+    for seed in range(3):
+        learner.update(_batch(learner, seed))
+    three = learner.take_stats()
+    assert three["lr"] == 2e-4 and np.isnan(three["replay_age"])  # hand-built batches: no age
+    assert 0.0 <= three["clipped"] <= 1.0
+
+
+def test_replay_sample_carries_the_transitions_age_in_episodes():
+    from types import SimpleNamespace
+
+    from pamerge.replay import ReplayBuffer
+
+    buf = ReplayBuffer(64, 2, 1)
+    for ep in range(3):
+        for t in range(4):  # what ReplayBuffer.add reads of a SlotState
+            state = SimpleNamespace(
+                frame=np.zeros((2, 4)),
+                alive=np.ones(2, bool),
+                front=-np.ones(2, int),
+                opposite=-np.ones(2, int),
+                t=t,
+            )
+            buf.add(ep, state)
+    batch = buf.sample(200, np.random.default_rng(0))
+    assert set(batch.age.tolist()) == {0, 1, 2}  # the newest episode (2) is age 0
+    assert "age" not in {
+        f.name for f in dataclasses.fields(batch)
+    }  # a plain Batch keeps its fields
+
+
+def test_settling_options_are_validated():
+    for bad, match in (
+        (dict(td_loss="l1"), r"td_loss = 'l1' is invalid: choose one of \['mse', 'huber'\]"),
+        (dict(huber_delta=0.0), "huber_delta = 0.0 is invalid: must be > 0"),
+        (dict(target_update_updates=-1), "target_update_updates = -1 is invalid"),
+        (dict(snapshot_every=2.5), "snapshot_every = 2.5 is invalid"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(**bad)
+    cfg = TrainConfig()
+    assert (cfg.td_loss, cfg.target_update_updates, cfg.snapshot_every) == ("mse", 0, 0)
+    for name in PRESETS:  # nothing shipped changes: every preset keeps the paper's loss and refresh
+        tc = PRESETS[name].train
+        assert (tc.td_loss, tc.target_update_updates, tc.snapshot_every) == ("mse", 0, 0)

@@ -17,6 +17,7 @@ from pamerge.checkpoint import CheckpointError
 from pamerge.config import PRESETS
 from pamerge.replay import ReplayBuffer
 from pamerge.run_folder import (
+    DIAGNOSTIC_COLUMNS,
     LOCK,
     METRICS_COLUMNS,
     VALIDATION_COLUMNS,
@@ -112,7 +113,10 @@ def test_csv_files_round_trip_and_read_as_arrays(tmp_path):
     write_metrics(tmp_path, [full, {**full, "episode": 1}])
     assert [r["episode"] for r in read_csv(tmp_path / "metrics.csv")] == ["0", "1"]
     table = read_metrics(tmp_path)
-    assert list(table) == list(METRICS_COLUMNS)
+    assert list(table) == [*METRICS_COLUMNS, *DIAGNOSTIC_COLUMNS]  # rows without them: NaN
+    assert all(np.isnan(table[k]).all() for k in DIAGNOSTIC_COLUMNS)
+    stats = {k: float(i) for i, k in enumerate(DIAGNOSTIC_COLUMNS)}
+    assert {k: with_updates(row, [1.0], stats | {"other": 1.0})[k] for k in stats} == stats
     assert (
         table["episode"].tolist() == [0.0, 1.0] and np.isnan(table["attention_entropy_front"]).all()
     )
@@ -226,3 +230,33 @@ def test_a_lock_from_another_host_or_unreadable_is_refused_saying_what_to_do(tmp
     with pytest.raises(FolderInUse, match="has a lock file that cannot be read"), locked(tmp_path):
         pass
     assert (tmp_path / LOCK).read_text() == "garbage"  # left for the user to judge
+
+
+def test_a_run_folder_without_the_diagnostic_columns_resumes_plots_and_loads(tmp_path):
+    """metrics.csv of an older pamerge has no diagnostic columns: the run resumes (its old rows keep
+    them empty), and its tables read, plot and load."""
+    import csv
+
+    from pamerge.plots import training_curves
+    from pamerge.policies import load_policy
+    from pamerge.run_folder import DIAGNOSTIC_COLUMNS, METRICS_COLUMNS, read_metrics
+    from pamerge.train import train
+
+    run = train(PRESETS["tiny"], "pa-qmix", 0, tmp_path / "run", episodes=2, progress=False)
+    with open(run / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    with open(run / "metrics.csv", "w", newline="") as fh:  # as an older pamerge wrote it
+        w = csv.DictWriter(fh, fieldnames=list(METRICS_COLUMNS), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    old = read_metrics(run)
+    assert "td_error" not in old and len(old["episode"]) == 2
+    train(PRESETS["tiny"], "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
+    table = read_metrics(run)
+    assert list(table) == [*METRICS_COLUMNS, *DIAGNOSTIC_COLUMNS]
+    assert np.isnan(table["td_error"][:2]).all() and np.isfinite(table["td_error"][2])
+    for k in METRICS_COLUMNS:
+        if k != "wall_time":
+            np.testing.assert_array_equal(table[k][:2], old[k])
+    training_curves({"pa-qmix": [run]})
+    load_policy(run / "policy.pt")
