@@ -469,17 +469,22 @@ class QMixLearner:
         age = getattr(batch, "age", None)  # (B,) episodes, set by ReplayBuffer.sample
         age_mean = float(np.mean(age)) if age is not None and len(age) else float("nan")
         if not isinstance(self._values, CompiledValues) or self._values.failed:
-            return self._step(*self._terms(*inputs), age_mean)
+            return self._update(inputs, age_mean)
         try:  # a compiled backward is built at its first call, so compiling can fail here too
-            return self._step(*self._terms(*inputs), age_mean)
+            return self._update(inputs, age_mean)
         except Exception as err:
             self._values.fall_back(err)
-            return self._step(*self._terms(*inputs), age_mean)
+            return self._update(inputs, age_mean)
 
-    def _step(self, q_tot: Tensor, y: Tensor, age: float = float("nan")) -> float:
-        """Backpropagate the TD loss of ``q_tot`` and ``y`` ``(B,)``, clip, and step the optimiser; keep
-        the update's statistics; returns the loss."""
-        loss = self._td_loss(q_tot, y)
+    def _update(self, inputs: tuple[Tensor, ...], age: float) -> float:
+        q_tot, y = self._terms(*inputs)
+        return self._step(self._td_loss(q_tot, y), (q_tot, y), age)
+
+    def _step(
+        self, loss: Tensor, terms: tuple[Tensor, Tensor] | None = None, age: float = float("nan")
+    ) -> float:
+        """Backpropagate ``loss``, clip, and step the optimiser; keep the update's statistics (those of
+        ``Q_tot`` and ``y`` from ``terms``, ``(B,)`` each; NaN without); returns the loss."""
         if not torch.isfinite(loss):
             return float("nan")
         self.optimizer.zero_grad(set_to_none=True)
@@ -494,10 +499,12 @@ class QMixLearner:
             norm = torch.nn.utils.get_total_norm([p.grad for p in self.params])
         self.optimizer.step()
         with torch.no_grad():  # one tensor, so that reading the statistics is the loss's one sync
-            stats = torch.stack(
-                [loss.detach(), (y - q_tot).abs().mean(), q_tot.mean(), y.mean(), norm]
-            )
-        value, td, q, target, grad = stats.tolist()
+            parts = [loss.detach(), norm]
+            if terms is not None:
+                q_tot, y = terms
+                parts += [(y - q_tot).abs().mean(), q_tot.mean(), y.mean()]
+            values = torch.stack(parts).tolist() + [float("nan")] * (5 - len(parts))
+        value, grad, td, q, target = values
         # clip_grad_norm_ scales by max_norm / (norm + 1e-6) where that is below 1
         self._stats.append((td, q, target, grad, float(clip > 0 and grad + 1e-6 > clip), age))
         self.n_updates += 1

@@ -22,6 +22,7 @@ from pamerge.run_folder import (
     METRICS_COLUMNS,
     read_config,
     read_metrics,
+    read_validation,
     snapshot_name,
     snapshots,
 )
@@ -196,3 +197,12 @@ def test_diagnose_bad_input_is_one_line(argv, match, tmp_path, capsys, runs):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("pamerge: error:") and match in err and "\n" not in err
+
+
+def test_a_larger_validation_set_is_fixed_and_extends_the_smaller(tmp_path):
+    from pamerge.seeds import validation_seeds
+
+    assert validation_seeds(20)[:5] == validation_seeds(5)  # 20 scenarios: the 5 and 15 more
+    preset = _preset(validation_episodes=20)
+    run = train(preset, "pa-qmix", 0, tmp_path / "run", episodes=1, progress=False)
+    assert read_validation(run)["scenarios"].tolist() == [20.0]
