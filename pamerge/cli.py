@@ -427,15 +427,16 @@ def _diagnose(a: argparse.Namespace) -> None:
             f"± {h['collisions_ci']:.3f}, collision-free {h['collision_free']:.0%}, "
             f"speed {h['mean_speed']:.2f} m/s"
         )
-    n = record["noise"]["collisions"]
-    if n["checks"]:
-        print(
-            f"collisions at {n['checks']} checks: validation SD {n['validation_sd']:.3f} "
-            f"({n['validation_scenarios']} scenarios), held-out SD {n['held_out_sd']:.3f} "
-            f"({n['held_out_scenarios']} scenarios), SD a {n['validation_scenarios']}-scenario check "
-            f"has by chance {n['noise_sd']:.3f}; {n['outside_band']} of {n['checks']} checks outside "
-            f"its 95% band"
-        )
+    for key, when in (("noise", "all"), ("noise_second_half", "second half")):
+        n = record[key]["collisions"]
+        if n["checks"]:
+            print(
+                f"collisions, {when} ({n['checks']} checks): validation SD {n['validation_sd']:.3f} "
+                f"({n['validation_scenarios']} scenarios), held-out SD {n['held_out_sd']:.3f} "
+                f"({n['held_out_scenarios']} scenarios), SD a {n['validation_scenarios']}-scenario "
+                f"check has by chance {n['noise_sd']:.3f}; {n['outside_band']} of {n['checks']} "
+                f"checks outside its 95% band"
+            )
     print(f"written to {record['figure']} (.svg, .json beside it)")
 
 

@@ -102,6 +102,7 @@ def noise_summary(
     validation: Mapping[str, np.ndarray] | None,
     held_out: Sequence[Mapping[str, Any]],
     metric: str = "collisions",
+    after: float = 0.0,
 ) -> dict[str, Any]:
     """How much of the validation checks' swing scenario sampling explains, at the snapshots' episodes.
 
@@ -110,12 +111,18 @@ def noise_summary(
     the snapshots' held-out means: how much the policy itself changes), ``noise_sd`` (the SD a check of
     the validation's size would have by scenario sampling alone, ``held-out SD / sqrt(scenarios)``,
     averaged over the snapshots), and ``outside_band`` (checks farther than ``1.96 noise`` from their
-    snapshot's held-out mean). Empty counts (``checks = 0``) where nothing matches."""
-    out: dict[str, Any] = {"metric": metric, "checks": 0}
+    snapshot's held-out mean). ``after``: only the checks after that many episodes (e.g. the second
+    half of training, where a run should have settled). Empty counts (``checks = 0``) where nothing
+    matches."""
+    out: dict[str, Any] = {"metric": metric, "after": after, "checks": 0}
     if validation is None or not held_out:
         return out
     by_episode = {int(e): i for i, e in enumerate(validation["episode"])}
-    pairs = [(h, by_episode[h["episode"]]) for h in held_out if h["episode"] in by_episode]
+    pairs = [
+        (h, by_episode[h["episode"]])
+        for h in held_out
+        if h["episode"] in by_episode and h["episode"] > after
+    ]
     if not pairs:
         return out
     checks = np.array([validation[metric][i] for _, i in pairs])  # (C,)
@@ -277,7 +284,8 @@ def diagnose(
     """Evaluate the snapshots of the run in ``folder`` (:func:`evaluate_snapshots`), draw
     :func:`diagnosis_figure` to ``out`` (default ``folder/diagnosis.png``; an ``.svg`` beside it) and
     write the numbers beside it as JSON (``out`` with suffix ``.json``: the held-out rows and
-    :func:`noise_summary` for collisions and mean speed). Returns that record, with ``"figure"``."""
+    :func:`noise_summary` for collisions and mean speed, over all checks and over the second half of
+    training). Returns that record, with ``"figure"``."""
     from pamerge.checkpoint import check_writable_file
 
     folder = Path(folder)
@@ -296,6 +304,11 @@ def diagnose(
         "run": str(folder),
         "held_out": held_out,
         "noise": {k: noise_summary(validation, held_out, k) for k in ("collisions", "mean_speed")},
+        # the second half of training, where the question is whether a settled policy still moves
+        "noise_second_half": {
+            k: noise_summary(validation, held_out, k, after=len(metrics["episode"]) / 2)
+            for k in ("collisions", "mean_speed")
+        },
         "diagnostics": [k for k in DIAGNOSTIC_COLUMNS if k in metrics],
         "figure": str(out),
     }

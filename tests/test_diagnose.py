@@ -134,6 +134,8 @@ def test_noise_summary_compares_checks_with_snapshots():
     assert s["held_out_sd"] == 0.0
     assert s["validation_sd"] == pytest.approx(np.std([0.6, 0.4], ddof=1))
     assert s["outside_band"] == 1  # 0.6 is 0.4 from 0.2, beyond 1.96 * 0.179; 0.4 is within
+    late = noise_summary(validation, held_out, after=10)  # the check after episode 20 only
+    assert late["checks"] == 1 and late["validation_mean"] == pytest.approx(0.4)
     assert noise_summary(None, held_out)["checks"] == 0
     assert noise_summary(validation, [])["checks"] == 0
 
