@@ -7,8 +7,7 @@ file                        what
 ==========================  ==========================================================================
 ``config.json``             the run configuration (:class:`RunConfig`: preset, algo, seed, backend and,
                             for a two-process run, ``"schedule": "parallel"``), written at the start
-``metrics.csv``             one row per training episode (:data:`METRICS_COLUMNS`, then
-                            :data:`DIAGNOSTIC_COLUMNS`)
+``metrics.csv``             one row per training episode (:data:`METRICS_COLUMNS`)
 ``validation.csv``          one row per validation check (:data:`VALIDATION_COLUMNS`)
 ``checkpoint.pt``           the latest resumable state (:func:`checkpoint_payload`) ...
 ``replay-e<k>.npz``         ... and the replay memory it names, both written atomically
@@ -107,20 +106,6 @@ SCHEDULES = (SEQUENTIAL, PARALLEL)
 """Training schedules: one process (:mod:`pamerge.train`) or acting and learning in two
 (:mod:`pamerge.parallel`). ``config.json`` records ``"schedule"`` only for the second."""
 
-METRICS_COLUMNS = (
-    "episode",
-    "episode_seed",
-    *METRIC_NAMES,
-    "attention_entropy_front",
-    "attention_entropy_opposite",
-    "epsilon",
-    "loss",
-    "updates",
-    "wall_time",
-)
-"""Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
-for VQMIX and for an encoder no decision of the episode used; ``wall_time`` in s since the run began."""
-
 DIAGNOSTIC_COLUMNS = (
     "lr",
     "td_error",
@@ -131,7 +116,7 @@ DIAGNOSTIC_COLUMNS = (
     "replay_age",
 )
 """The learner's diagnostics of each episode's updates (:meth:`QMixLearner.take_stats
-<pamerge.qmix.QMixLearner.take_stats>`), after :data:`METRICS_COLUMNS` in ``metrics.csv``: ``lr`` = the
+<pamerge.qmix.QMixLearner.take_stats>`), the last of :data:`METRICS_COLUMNS` in ``metrics.csv``: ``lr`` = the
 learning rate of the episode's updates; means over the updates of ``td_error`` = ``|y - Q_tot(s, a)|``
 (the TD error in loss units: rewards x ``reward_scale``), ``q_tot`` = the online ``Q_tot(s, a)`` of the
 sampled transitions, ``q_target`` = their TD target ``y`` (``q_tot`` far from ``q_target``, or both
@@ -139,6 +124,22 @@ growing without bound, is a value estimate running away), ``grad_norm`` = the gr
 clipping, ``clipped`` = the share of updates whose gradient was clipped (``train.grad_clip``),
 ``replay_age`` = the sampled transitions' age in episodes. NaN for an episode without updates; empty in
 the rows of a run folder written before pamerge logged them (read back as NaN)."""
+
+METRICS_COLUMNS = (
+    "episode",
+    "episode_seed",
+    *METRIC_NAMES,
+    "attention_entropy_front",
+    "attention_entropy_opposite",
+    "epsilon",
+    "loss",
+    "updates",
+    "wall_time",
+    *DIAGNOSTIC_COLUMNS,
+)
+"""Columns of ``metrics.csv``; the attention entropies (1 = uniform, see :mod:`pamerge.analysis`) are NaN
+for VQMIX and for an encoder no decision of the episode used; ``wall_time`` in s since the run began; the
+learner's diagnostics (:data:`DIAGNOSTIC_COLUMNS`) last."""
 
 SHIELD_COLUMNS = ("shield_intervention_rate", "shield_fallbacks")
 """The columns ``metrics.csv`` gains in a run trained with the safety shield (``pamerge train --shield``):
@@ -392,11 +393,11 @@ def read_validation(folder: Path | str) -> dict[str, np.ndarray] | None:
 
 
 def write_metrics(folder: Path | str, rows: Sequence[Mapping[str, Any]]) -> None:
-    """Write ``folder/metrics.csv`` (atomically): :data:`METRICS_COLUMNS`, :data:`DIAGNOSTIC_COLUMNS`
-    (empty in rows without them: a resumed run of an older pamerge) and, for a run with the safety
-    shield, :data:`SHIELD_COLUMNS`."""
+    """Write ``folder/metrics.csv`` (atomically): :data:`METRICS_COLUMNS` (the
+    :data:`DIAGNOSTIC_COLUMNS` empty in rows without them: a resumed run of an older pamerge) and, for a
+    run with the safety shield, :data:`SHIELD_COLUMNS`."""
     shield = bool(rows) and SHIELD_COLUMNS[0] in rows[0]
-    columns = METRICS_COLUMNS + DIAGNOSTIC_COLUMNS + (SHIELD_COLUMNS if shield else ())
+    columns = METRICS_COLUMNS + (SHIELD_COLUMNS if shield else ())
     write_csv(Path(folder) / METRICS, columns, rows)
 
 

@@ -55,7 +55,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 @pytest.mark.parametrize("schedule", ["sequential", "parallel"])
 def test_metrics_gain_the_diagnostics_after_the_existing_columns(runs, schedule):
     rows = _rows(runs[schedule])
-    assert list(rows[0]) == [*METRICS_COLUMNS, *DIAGNOSTIC_COLUMNS]
+    assert list(rows[0]) == list(METRICS_COLUMNS)
     for r in rows:
         if int(r["updates"]) == 0:
             assert all(r[k] == "nan" for k in DIAGNOSTIC_COLUMNS if k != "lr")
@@ -171,12 +171,13 @@ def test_diagnose_an_older_run_without_diagnostics_or_snapshots(runs, tmp_path):
     """A run folder of an older pamerge (no diagnostic columns, no snapshots): the figure says so."""
     import shutil
 
+    OLD_COLUMNS = [c for c in METRICS_COLUMNS if c not in DIAGNOSTIC_COLUMNS]
     old = tmp_path / "old"
     shutil.copytree(runs["sequential"], old)
     shutil.rmtree(old / "snapshots")
     rows = _rows(old)
     with open(old / "metrics.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(METRICS_COLUMNS), extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=OLD_COLUMNS, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     record = diagnose(old, episodes=2, progress=False)

@@ -113,7 +113,7 @@ def test_csv_files_round_trip_and_read_as_arrays(tmp_path):
     write_metrics(tmp_path, [full, {**full, "episode": 1}])
     assert [r["episode"] for r in read_csv(tmp_path / "metrics.csv")] == ["0", "1"]
     table = read_metrics(tmp_path)
-    assert list(table) == [*METRICS_COLUMNS, *DIAGNOSTIC_COLUMNS]  # rows without them: NaN
+    assert list(table) == list(METRICS_COLUMNS)  # the diagnostics of rows without them: NaN
     assert all(np.isnan(table[k]).all() for k in DIAGNOSTIC_COLUMNS)
     stats = {k: float(i) for i, k in enumerate(DIAGNOSTIC_COLUMNS)}
     assert {k: with_updates(row, [1.0], stats | {"other": 1.0})[k] for k in stats} == stats
@@ -242,20 +242,21 @@ def test_a_run_folder_without_the_diagnostic_columns_resumes_plots_and_loads(tmp
     from pamerge.run_folder import DIAGNOSTIC_COLUMNS, METRICS_COLUMNS, read_metrics
     from pamerge.train import train
 
+    OLD_COLUMNS = [c for c in METRICS_COLUMNS if c not in DIAGNOSTIC_COLUMNS]  # before them
     run = train(PRESETS["tiny"], "pa-qmix", 0, tmp_path / "run", episodes=2, progress=False)
     with open(run / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     with open(run / "metrics.csv", "w", newline="") as fh:  # as an older pamerge wrote it
-        w = csv.DictWriter(fh, fieldnames=list(METRICS_COLUMNS), extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=OLD_COLUMNS, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     old = read_metrics(run)
     assert "td_error" not in old and len(old["episode"]) == 2
     train(PRESETS["tiny"], "pa-qmix", 0, run, episodes=3, resume=True, progress=False)
     table = read_metrics(run)
-    assert list(table) == [*METRICS_COLUMNS, *DIAGNOSTIC_COLUMNS]
+    assert list(table) == list(METRICS_COLUMNS)
     assert np.isnan(table["td_error"][:2]).all() and np.isfinite(table["td_error"][2])
-    for k in METRICS_COLUMNS:
+    for k in OLD_COLUMNS:
         if k != "wall_time":
             np.testing.assert_array_equal(table[k][:2], old[k])
     training_curves({"pa-qmix": [run]})
