@@ -257,7 +257,7 @@ def diagnosis_figure(
                 noise = 1.96 * np.array([h[f"{key}_sd"] for h in held_out]) / math.sqrt(n_val)
                 ax.fill_between(
                     hx,
-                    hy - noise,
+                    np.maximum(hy - noise, 0.0),  # a count or a speed is never negative
                     hy + noise,
                     color="0.5",
                     alpha=0.18,
