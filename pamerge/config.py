@@ -525,6 +525,11 @@ class SafetyConfig:
     """Merge: the vehicle passing first also keeps the rule behind the nearest place where a vehicle of
     the other stream could be without being its opposite vehicle (its information state shows one
     opposite vehicle only; see :mod:`pamerge.safety`). False trusts that nothing is hidden."""
+    creep_speed: float = 5.0
+    """The standstill convention, m/s: the vehicle passing first may creep past the hidden-vehicle guard
+    at up to this speed (after the step) while it can still stop before the merge point, so two vehicles
+    at rest side by side at the conflict zone do not wait for each other forever (:mod:`pamerge.safety`).
+    0 keeps the guard strict."""
     replacement: str = "q"
     """How an unsafe action is replaced: ``"q"`` (the safe action of highest Q-value when the policy exposes
     its Q-values, else as ``"nearest"``) or ``"nearest"`` (the safe acceleration nearest the chosen one);
@@ -540,6 +545,7 @@ class SafetyConfig:
         _positive(self, "conflict_zone", allow_zero=True)
         if not isinstance(self.hidden_leader, bool):
             _fail(self, "hidden_leader", self.hidden_leader, "must be True or False")
+        _positive(self, "creep_speed", allow_zero=True)
         if self.replacement not in SHIELD_REPLACEMENTS:
             _fail(
                 self, "replacement", self.replacement, f"choose one of {list(SHIELD_REPLACEMENTS)}"

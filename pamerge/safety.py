@@ -82,6 +82,21 @@ With ``SafetyConfig.hidden_leader`` (the default) the vehicle passing first keep
 least favourable hidden vehicle too, unless it can still stop before the conflict zone. A vehicle passing
 second needs no such guard: anything hidden ahead of it is ahead of the vehicle it follows.
 
+**The standstill convention.** The guard alone can deadlock: two vehicles that come to rest side by
+side at the start of the conflict zone tie, the highway vehicle passes first, and its least favourable
+hidden vehicle stands at rest ``L + min_gap`` ahead of the merge-road one -- exactly ``min_gap`` ahead
+of its own bumper, so no forward move keeps the rule; the merge-road vehicle yields to it, and both
+wait for the rest of the episode. The convention, which each of the two computes from its own rows
+alone: the vehicle passing first may *creep* past the guard -- an action whose speed after the step is
+at most ``SafetyConfig.creep_speed`` (5 m/s) and after which the vehicle can still stop before the
+merge point is merge-safe even where the guard's margin is short. Braking keeps both conditions true,
+so the rule stays invariant. What it gives up: a hidden vehicle at rest or crawling within a few metres
+ahead in the conflict zone is no longer guaranteed a gap; what bounds it is that the creeping vehicle
+can stop within ``dt v + v^2 / (2 b_e)`` (2.6 m at 5 m/s), and that a vehicle of the other stream
+closer to the ego than its opposite vehicle becomes the opposite vehicle, so it is seen (and ordered
+by the merge rule) once the ego has crept half-way to it. The vehicle told to pass second is not
+touched by the convention: it still keeps the rule behind the creeping one.
+
 **Fallback.** When no action is safe, the strongest braking action is the one allowed (:meth:`Shield.allowed`)
 and the case is counted (:class:`ShieldStats`).
 
@@ -215,6 +230,9 @@ class ShieldCheck:
     """``(..., )`` int: :data:`GOES_FIRST`, :data:`YIELDS` or :data:`NO_CONFLICT`."""
     s: np.ndarray
     """``(..., 3)`` path coordinates (m) of the ego, front and opposite vehicles (NaN where absent)."""
+    creep: np.ndarray
+    """``(..., A)`` bool: the action is merge-safe by the standstill convention alone (the vehicle
+    passing first creeping past the hidden-vehicle guard; see the module docstring)."""
 
 
 class Shield:
@@ -327,6 +345,22 @@ class Shield:
                 margin((s_h - s_e - L)[..., None], v_h[..., None], v_e[..., None], acc),
                 merge_margin,
             )
+            # The standstill convention: at rest beside its opposite vehicle the guard's least
+            # favourable hidden vehicle stands L + min_gap ahead, so the vehicle passing first could
+            # never move and the other waits behind it. It may creep (speed after the step at most
+            # creep_speed, m/s) while it can still stop before the merge point; braking keeps both true.
+            v1 = np.clip(v_e[..., None] + acc * self._kw["dt"], 0.0, cfg.v_max)  # (..., A) m/s
+            stop_at = s_e[..., None] + stopping_distance(
+                v_e[..., None], acc, dt=self._kw["dt"], v_max=cfg.v_max, ego_decel=self.ego_decel
+            )
+            creep = (
+                hidden[..., None]
+                & (v1 <= self.safety.creep_speed)
+                & (stop_at <= merge_x)
+                & (self.safety.creep_speed > 0.0)
+            )
+        else:
+            creep = np.zeros(merge_margin.shape, dtype=bool)
         # Before the conflict zone the two roads are apart: a vehicle that can still stop before it
         # cannot touch the other stream, whatever the order; only once it could not does the merge
         # rule above bind. (Both are kept true by braking, so the union is still invariant.)
@@ -335,7 +369,7 @@ class Shield:
             s_e[..., None] + stopping_distance(v_e[..., None], acc, **kw)
         )
         stop_margin = np.where(np.isfinite(merge_margin), stop_margin, np.inf)
-        merge_ok = (merge_margin >= m) | (stop_margin >= 0.0)
+        merge_ok = (merge_margin >= m) | (stop_margin >= 0.0) | creep
         safe = present[..., None] & (front_margin >= m) & merge_ok
         fallback = present & ~safe.any(axis=-1)
         front_ok = (front_margin >= m).any(axis=-1)
@@ -358,6 +392,7 @@ class Shield:
             stop_margin,
             role.astype(np.int64),
             s,
+            creep,
         )
 
     def allowed(self, obs: np.ndarray) -> np.ndarray:

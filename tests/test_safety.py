@@ -250,6 +250,28 @@ def test_passing_first_keeps_clear_of_a_vehicle_the_state_may_hide() -> None:
     assert Shield(CFG).check(obs_row(highway, opp=far)).safe.all()
 
 
+def test_at_rest_side_by_side_the_vehicle_passing_first_may_creep() -> None:
+    # Both at rest level with each other at the start of the conflict zone: the tie goes to the highway
+    # vehicle, whose hidden-vehicle guard alone would allow no forward move (the deadlock); the
+    # standstill convention lets it creep, up to creep_speed, and the merge-road vehicle still yields.
+    d = SafetyConfig().conflict_zone
+    highway = (CFG.merge_position - d, 0.0, 0.0, 0.0)
+    ramp = (*_ramp_xy(d), 0.0, 0.0)
+    c = Shield(CFG).check(np.stack([obs_row(highway, opp=ramp), obs_row(ramp, opp=highway)]))
+    assert c.merge_role.tolist() == [GOES_FIRST, YIELDS]
+    strict = Shield(CFG, SafetyConfig(creep_speed=0.0)).check(obs_row(highway, opp=ramp))
+    assert not strict.safe[ACC > 0].any() and not strict.creep.any()
+    creep_ok = np.clip(ACC * DT, 0.0, None) <= SafetyConfig().creep_speed
+    assert c.safe[0].tolist() == creep_ok.tolist() and c.creep[0, ACC > 0].all()
+    assert not c.safe[1, ACC > 0].any()  # the merge-road vehicle waits behind it
+    # Moving at 8 m/s the convention does not apply: the guard binds as before.
+    moving = Shield(CFG).check(obs_row((highway[0], 0.0, 8.0, 0.0), opp=(*ramp[:2], 8.0, 0.0)))
+    assert not moving.creep.any()
+    # Nor can a vehicle creep past the merge point: it must still be able to stop before it.
+    near = (CFG.merge_position - 0.1, 0.0, 1.5, 0.0)
+    assert not Shield(CFG).check(obs_row(near, opp=(*_ramp_xy(0.1), 1.5, 0.0))).creep.any()
+
+
 def test_past_the_merge_point_there_is_no_conflict() -> None:
     c = Shield(CFG).check(obs_row((205.0, 0.0, 10.0, 0.0), opp=(150.0, 0.0, 10.0, 0.0)))
     assert c.merge_role == NO_CONFLICT
@@ -429,6 +451,11 @@ def _check_invariance(steps, tol: float) -> tuple[int, int]:
             elif same_pair and c0.merge_role[i] == YIELDS == c1.merge_role[i]:
                 assert c1.merge_margin[i, BRAKE] >= M - tol, (step.state.t, i)  # still behind o
                 n_merge += 1
+            elif same_pair and c0.creep[i, a] and c1.merge_role[i] == GOES_FIRST:
+                # crept past the hidden-vehicle guard: braking is still a creep (or plainly safe)
+                ok = c1.creep[i, BRAKE] or c1.merge_margin[i, BRAKE] >= M - tol
+                assert ok, (step.state.t, i)
+                n_merge += 1
     return n_front, n_merge
 
 
@@ -463,6 +490,37 @@ def test_every_allowed_action_keeps_the_rule_under_the_worst_case(sumo_steps) ->
                 assert shield.check(nxt).front_margin[BRAKE] >= M - 1e-3
                 checked += 1
     assert checked > 500
+
+
+@pytest.mark.slow
+def test_two_vehicles_at_rest_side_by_side_drive_through() -> None:
+    """The standstill the hidden-vehicle guard used to cause (small preset, ``idm-blind``, scenario
+    1000000: veh05 on the merge road and veh06 on lane 0 at rest side by side from 22 s): under the
+    standstill convention both pass the merge point, nobody collides and nobody stands for 10 s."""
+    small = get_preset("small")
+    policy = shielded(make_policy("idm-blind", scenario=small.scenario))
+    env = make_env(policy, small.scenario, small.reward, "sumo")
+    try:
+        steps = list(rollout(env, policy, 1_000_000))
+    finally:
+        env.close()
+    assert sum(st.next.collisions for st in steps) == 0
+    at_rest = sum((st.next.frame[:, 2] < 0.1) & st.next.snapshot.present for st in steps)
+    assert at_rest.max() * small.scenario.step_length < 10.0, at_rest
+    last = steps[-1].next.snapshot
+    for i in (5, 6):  # arrived (left the network) or past the merge point
+        assert not last.present[i] or last.s[i] > small.scenario.merge_position, i
+    # The strict guard (no creeping) is what stood still: the test can fail.
+    strict = shielded(
+        make_policy("idm-blind", scenario=small.scenario), safety=SafetyConfig(creep_speed=0.0)
+    )
+    env = make_env(strict, small.scenario, small.reward, "sumo")
+    try:
+        steps = list(rollout(env, strict, 1_000_000))
+    finally:
+        env.close()
+    at_rest = sum((st.next.frame[:, 2] < 0.1) & st.next.snapshot.present for st in steps)
+    assert at_rest.max() * small.scenario.step_length > 10.0
 
 
 @pytest.mark.slow
