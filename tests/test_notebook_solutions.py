@@ -56,6 +56,7 @@ def _checker(name: str):
         "recording",
         "highway",
         "attention_analysis",
+        "safety",
     ):
         mod = __import__(f"{pkg.__name__}.{module}", fromlist=[name])
         if hasattr(mod, name):

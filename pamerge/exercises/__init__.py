@@ -22,6 +22,7 @@ cells to show that a notebook solved in place still passes its tests.
 | :mod:`~pamerge.exercises.recording` | 07 | ``check_received_weights`` |
 | :mod:`~pamerge.exercises.highway` | 08 | ``check_decision_step`` |
 | :mod:`~pamerge.exercises.attention_analysis` | 09 | ``check_window_normalise`` |
+| :mod:`~pamerge.exercises.safety` | 11 | ``check_safe_distance`` |
 
 Usage in a notebook::
 

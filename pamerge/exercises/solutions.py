@@ -42,6 +42,7 @@ __all__ = [
     "received_weights",
     "decision_step",
     "window_normalise",
+    "safe_distance",
 ]
 
 
@@ -208,3 +209,22 @@ def window_normalise(hist: Tensor, floor: float) -> Tensor:
     mean = hist.mean(dim=1, keepdim=True)  # (B, 1, F)
     var = hist.var(dim=1, unbiased=False, keepdim=True)  # (B, 1, F), the population variance
     return (hist - mean) / torch.sqrt(var + floor**2)  # (B, T, F)
+
+
+# --- lesson 11 ---------------------------------------------------------------------------------------
+def safe_distance(
+    v: np.ndarray,
+    v_lead: np.ndarray,
+    accel: np.ndarray,
+    dt: float,
+    v_max: float,
+    ego_decel: float,
+    lead_decel: float,
+) -> np.ndarray:
+    """The shortest bumper gap (m) from which the ego, holding ``accel`` for one step and then braking at
+    ``ego_decel``, stops behind a leader braking at ``lead_decel`` from now on (elementwise)."""
+    v1 = np.clip(v + accel * dt, 0.0, v_max)  # m/s, the ego's speed after the reaction step
+    reaction = dt * (v + v1) / 2.0  # m covered while reacting (the speed changes linearly)
+    ego_brake = v1**2 / (2.0 * ego_decel)  # m to a stop from v1
+    lead_brake = v_lead**2 / (2.0 * lead_decel)  # m the leader covers braking as hard as it can
+    return reaction + ego_brake - lead_brake
