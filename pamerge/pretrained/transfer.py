@@ -10,6 +10,15 @@ scenarios (the same episodes: evaluation is deterministic), and only the ones wi
 to classify it (:func:`pamerge.collisions.classify_rows`, which checks each re-run collides as recorded);
 everything else runs here. ``idm_100``: highway-env's IDM on 100 held-out scenarios. The file's other
 blocks are kept as they are.
+
+``--shield`` writes the ``transfer_shielded`` block instead (the other blocks kept)::
+
+    python -m pamerge.pretrained.transfer pamerge/pretrained/small/cross_simulator.json 10 --shield
+
+the same shipped PA-QMIX and VQMIX ``best.pt`` (all ten seeds), ``idm-blind`` and ``random`` under the
+safety shield (:mod:`pamerge.safety`) on the first N held-out scenarios in both simulators. The SUMO
+rows are the first N scenarios of ``small/shielded/shipped_under_shield.json`` (the same episodes:
+evaluation is deterministic); the highway-native ones run here.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +37,11 @@ from pamerge.evaluate import summarise
 from pamerge.pretrained import PRETRAINED_DIR, load_evaluation, run_dirs
 
 SMALL = PRESETS["small"]
+SHIELDED = replace(SMALL, safety=replace(SMALL.safety, enabled=True))
+"""The small preset with the shield on (what ``pamerge evaluate --shield`` runs)."""
 BASELINES = ("idm", "idm-blind", "idm-fast")
+SHIELDED_LABELS = ("pa-qmix", "vqmix", "idm-blind", "random")
+UNDER_SHIELD = PRETRAINED_DIR / "small" / "shielded" / "shipped_under_shield.json"
 NATIVE_TRAINED = "pa-qmix-highway-native"
 ROOT = PRETRAINED_DIR.parent.parent  # the repository (or the install prefix holding pamerge/)
 
@@ -44,22 +58,24 @@ def _checkpoints(label: str) -> list[str]:
 def _specs(label: str) -> list[Any]:
     from pamerge.evaluate import PolicySpec
 
-    if label in BASELINES:
+    if label in BASELINES or label == "random":
         return [PolicySpec(label)]
     algo = "pa-qmix" if label.startswith("pa-qmix") else label
     return [PolicySpec(algo, ck, label=label) for ck in _checkpoints(label)]
 
 
-def _evaluate(task: tuple[str, str, int]) -> tuple[str, str, list[dict]]:
-    """One (backend, label) evaluation with causes, in a fresh process (libsumo: one simulation each)."""
+def _evaluate(task: tuple) -> tuple[str, str, list[dict]]:
+    """One (backend, label) evaluation with causes, in a fresh process (libsumo: one simulation each);
+    a fourth element ``"shield"`` runs it under the shield."""
     import torch
 
     torch.set_num_threads(1)
     os.chdir(
         ROOT
     )  # checkpoints and the rows' "source" are repository-relative, as in evaluation.json
-    backend, label, n = task
-    result = evaluate_with_causes(_specs(label), SMALL, n, backend=backend, progress=False)
+    backend, label, n = task[:3]
+    preset = SHIELDED if task[3:] == ("shield",) else SMALL
+    result = evaluate_with_causes(_specs(label), preset, n, backend=backend, progress=False)
     return backend, label, result["episodes"][label]
 
 
@@ -89,7 +105,7 @@ def _run(job: tuple[tuple, Path | None]) -> tuple[str, str, list[dict]]:
     if done is not None and done.exists():  # finished by an earlier, interrupted run
         backend, label, rows = json.loads(done.read_text())
         return backend, label, rows
-    out = _classify(task[1:]) if task[0] == "classify" else _evaluate(task[1:])
+    out = _classify(task[1:]) if task[0] == "classify" else _evaluate(task[1:])  # type: ignore[arg-type]
     if done is not None:
         done.write_text(json.dumps(out))
     return out
@@ -137,6 +153,34 @@ def build(
     return block
 
 
+def build_shielded(n: int, workers: int, cache: Path | None = None) -> dict[str, Any]:
+    """The ``"transfer_shielded"`` block for the first ``n`` held-out scenarios: SUMO rows from
+    ``small/shielded/shipped_under_shield.json``, highway-native rows evaluated here (``cache``: as in
+    :func:`build`)."""
+    tasks = [("evaluate", "highway-native", label, n, "shield") for label in SHIELDED_LABELS]
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+    jobs = [(t, cache) for t in tasks]
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, maxtasksperchild=1) as pool:
+        native = {label: r for _, label, r in pool.map(_run, jobs, chunksize=1)}
+    shipped = json.loads(UNDER_SHIELD.read_text())
+    first = shipped["config"]["seeds"][0]
+    sumo = {
+        label: [r for r in shipped["episodes"][label] if r["seed"] < first + n]
+        for label in SHIELDED_LABELS
+    }
+    rows = {"sumo": sumo, "highway-native": {label: native[label] for label in SHIELDED_LABELS}}
+    block = transfer_table(rows)
+    block["note"] = (
+        "under the safety shield (pamerge.safety); the same held-out scenarios in both simulators; "
+        "sumo: the first n scenarios of small/shielded/shipped_under_shield.json; made by python -m "
+        "pamerge.pretrained.transfer --shield; see README.md beside this file"
+    )
+    block["checkpoints"] = {label: _checkpoints(label) for label in ("pa-qmix", "vqmix")}
+    return block
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -148,8 +192,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--idm-episodes", type=int, default=100, help="scenarios of highway-env's IDM alone"
     )
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="write the transfer_shielded block (the shipped policies under the shield) instead",
+    )
     a = p.parse_args(argv)
     data = json.loads(a.out.read_text()) if a.out.exists() else {}
+    if a.shield:
+        data["transfer_shielded"] = build_shielded(a.n, a.workers, a.cache)
+        a.out.write_text(json.dumps(data, indent=1) + "\n")
+        print(f"written to {a.out}")
+        return
     block = build(a.n, a.workers, a.cache, a.idm_episodes)
     data["note"] = (
         "sumo, highway: the mirror port against SUMO (previous small preset, 50 held-out scenarios); "
