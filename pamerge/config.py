@@ -525,11 +525,13 @@ class SafetyConfig:
     """Merge: the vehicle passing first also keeps the rule behind the nearest place where a vehicle of
     the other stream could be without being its opposite vehicle (its information state shows one
     opposite vehicle only; see :mod:`pamerge.safety`). False trusts that nothing is hidden."""
-    creep_speed: float = 5.0
-    """The standstill convention, m/s: the vehicle passing first may creep past the hidden-vehicle guard
-    at up to this speed (after the step) while it can still stop before the merge point, so two vehicles
-    at rest side by side at the conflict zone do not wait for each other forever (:mod:`pamerge.safety`).
-    0 keeps the guard strict."""
+    creep_speed: float = 0.0
+    """The standstill convention, m/s (0: off, the default): the vehicle passing first may creep past the
+    hidden-vehicle guard at up to this speed (after the step) while its opposite vehicle is at rest and it
+    can still stop before the merge point, so two vehicles at rest side by side at the conflict zone do
+    not wait for each other for the rest of the episode. It gives up the guard's guarantee, and in
+    highway-env's geometry it collides (:mod:`pamerge.safety` says where); kept as an option for
+    experiments, not for safety."""
     replacement: str = "q"
     """How an unsafe action is replaced: ``"q"`` (the safe action of highest Q-value when the policy exposes
     its Q-values, else as ``"nearest"``) or ``"nearest"`` (the safe acceleration nearest the chosen one);

@@ -82,20 +82,21 @@ With ``SafetyConfig.hidden_leader`` (the default) the vehicle passing first keep
 least favourable hidden vehicle too, unless it can still stop before the conflict zone. A vehicle passing
 second needs no such guard: anything hidden ahead of it is ahead of the vehicle it follows.
 
-**The standstill convention.** The guard alone can deadlock: two vehicles that come to rest side by
+**The standstill (an open problem).** The guard can deadlock: two vehicles that come to rest side by
 side at the start of the conflict zone tie, the highway vehicle passes first, and its least favourable
-hidden vehicle stands at rest ``L + min_gap`` ahead of the merge-road one -- exactly ``min_gap`` ahead
-of its own bumper, so no forward move keeps the rule; the merge-road vehicle yields to it, and both
-wait for the rest of the episode. The convention, which each of the two computes from its own rows
-alone: the vehicle passing first may *creep* past the guard -- an action whose speed after the step is
-at most ``SafetyConfig.creep_speed`` (5 m/s) and after which the vehicle can still stop before the
-merge point is merge-safe even where the guard's margin is short. Braking keeps both conditions true,
-so the rule stays invariant. What it gives up: a hidden vehicle at rest or crawling within a few metres
-ahead in the conflict zone is no longer guaranteed a gap; what bounds it is that the creeping vehicle
-can stop within ``dt v + v^2 / (2 b_e)`` (2.6 m at 5 m/s), and that a vehicle of the other stream
-closer to the ego than its opposite vehicle becomes the opposite vehicle, so it is seen (and ordered
-by the merge rule) once the ego has crept half-way to it. The vehicle told to pass second is not
-touched by the convention: it still keeps the rule behind the creeping one.
+hidden vehicle stands at rest ``L + min_gap`` ahead of the merge-road one -- exactly ``min_gap`` ahead of
+its own bumper, so no forward move keeps the rule; the merge-road vehicle yields to it, and both wait
+for the rest of the episode. ``SafetyConfig.creep_speed`` > 0 turns on a convention each vehicle can
+compute from its own rows: the vehicle passing first may *creep* past the guard -- an action after
+which its speed is at most ``creep_speed`` and it can still stop before the merge point, while its
+opposite vehicle is at rest (it waits for the ego) -- and braking keeps these true, so the rule stays
+invariant. It resolves the deadlock in SUMO, where the two roads only touch in the last metres before
+the merge point. But it drops exactly the case the guard exists for: the hidden vehicle can really be
+there, at rest ahead of the ego's opposite vehicle in the conflict zone (itself waiting on its own
+guard), and on highway-env's sine-shaped ramp, which overlaps lane 0 for most of the zone, the creeping
+vehicle runs into it (``tests/test_safety.py`` has the scenario). No convention on these rows alone can
+tell that vehicle from an empty road; seeing it needs more than one opposite vehicle in the information
+state. So the default is 0, the strict guard, and the standstill stays a known price of the shield.
 
 **Fallback.** When no action is safe, the strongest braking action is the one allowed (:meth:`Shield.allowed`)
 and the case is counted (:class:`ShieldStats`).
@@ -134,6 +135,9 @@ __all__ = [
     "YIELDS",
     "NO_CONFLICT",
 ]
+
+REST_SPEED = 0.1
+"""m/s: a vehicle this slow or slower is at rest for the standstill convention (:mod:`pamerge.safety`)."""
 
 GOES_FIRST = 1
 """``ShieldCheck.merge_role``: the agent passes the merge point before its opposite vehicle."""
@@ -345,16 +349,18 @@ class Shield:
                 margin((s_h - s_e - L)[..., None], v_h[..., None], v_e[..., None], acc),
                 merge_margin,
             )
-            # The standstill convention: at rest beside its opposite vehicle the guard's least
-            # favourable hidden vehicle stands L + min_gap ahead, so the vehicle passing first could
-            # never move and the other waits behind it. It may creep (speed after the step at most
-            # creep_speed, m/s) while it can still stop before the merge point; braking keeps both true.
+            # The standstill convention (off unless creep_speed > 0; see the module docstring): at rest
+            # beside its opposite vehicle the guard's least favourable hidden vehicle stands L + min_gap
+            # ahead, so the vehicle passing first could never move and the other waits behind it. It
+            # may creep (speed after the step at most creep_speed, m/s) while the opposite vehicle is at
+            # rest and it can still stop before the merge point; braking keeps these true.
             v1 = np.clip(v_e[..., None] + acc * self._kw["dt"], 0.0, cfg.v_max)  # (..., A) m/s
             stop_at = s_e[..., None] + stopping_distance(
                 v_e[..., None], acc, dt=self._kw["dt"], v_max=cfg.v_max, ego_decel=self.ego_decel
             )
             creep = (
                 hidden[..., None]
+                & (v_o <= REST_SPEED)[..., None]  # the opposite vehicle waits for the ego
                 & (v1 <= self.safety.creep_speed)
                 & (stop_at <= merge_x)
                 & (self.safety.creep_speed > 0.0)

@@ -250,26 +250,29 @@ def test_passing_first_keeps_clear_of_a_vehicle_the_state_may_hide() -> None:
     assert Shield(CFG).check(obs_row(highway, opp=far)).safe.all()
 
 
-def test_at_rest_side_by_side_the_vehicle_passing_first_may_creep() -> None:
+def test_at_rest_side_by_side_the_vehicle_passing_first_may_creep_when_asked_to() -> None:
     # Both at rest level with each other at the start of the conflict zone: the tie goes to the highway
-    # vehicle, whose hidden-vehicle guard alone would allow no forward move (the deadlock); the
-    # standstill convention lets it creep, up to creep_speed, and the merge-road vehicle still yields.
+    # vehicle, whose hidden-vehicle guard allows no forward move (the standstill); with creep_speed > 0
+    # the standstill convention lets it creep, and the merge-road vehicle still yields.
     d = SafetyConfig().conflict_zone
     highway = (CFG.merge_position - d, 0.0, 0.0, 0.0)
     ramp = (*_ramp_xy(d), 0.0, 0.0)
-    c = Shield(CFG).check(np.stack([obs_row(highway, opp=ramp), obs_row(ramp, opp=highway)]))
+    creeping = Shield(CFG, SafetyConfig(creep_speed=5.0))
+    c = creeping.check(np.stack([obs_row(highway, opp=ramp), obs_row(ramp, opp=highway)]))
     assert c.merge_role.tolist() == [GOES_FIRST, YIELDS]
-    strict = Shield(CFG, SafetyConfig(creep_speed=0.0)).check(obs_row(highway, opp=ramp))
+    strict = Shield(CFG).check(obs_row(highway, opp=ramp))  # the default
+    assert SafetyConfig().creep_speed == 0.0
     assert not strict.safe[ACC > 0].any() and not strict.creep.any()
-    creep_ok = np.clip(ACC * DT, 0.0, None) <= SafetyConfig().creep_speed
-    assert c.safe[0].tolist() == creep_ok.tolist() and c.creep[0, ACC > 0].all()
+    assert c.safe[0].all() and c.creep[0, ACC > 0].all()
     assert not c.safe[1, ACC > 0].any()  # the merge-road vehicle waits behind it
-    # Moving at 8 m/s the convention does not apply: the guard binds as before.
-    moving = Shield(CFG).check(obs_row((highway[0], 0.0, 8.0, 0.0), opp=(*ramp[:2], 8.0, 0.0)))
+    # Moving at 8 m/s, or with the opposite vehicle moving, the convention does not apply.
+    moving = creeping.check(obs_row((highway[0], 0.0, 8.0, 0.0), opp=(*ramp[:2], 0.0, 0.0)))
     assert not moving.creep.any()
+    other_moves = creeping.check(obs_row(highway, opp=(*ramp[:2], 1.0, 0.0)))
+    assert not other_moves.creep.any()
     # Nor can a vehicle creep past the merge point: it must still be able to stop before it.
     near = (CFG.merge_position - 0.1, 0.0, 1.5, 0.0)
-    assert not Shield(CFG).check(obs_row(near, opp=(*_ramp_xy(0.1), 1.5, 0.0))).creep.any()
+    assert not creeping.check(obs_row(near, opp=(*_ramp_xy(0.1), 0.0, 0.0))).creep.any()
 
 
 def test_past_the_merge_point_there_is_no_conflict() -> None:
@@ -492,35 +495,50 @@ def test_every_allowed_action_keeps_the_rule_under_the_worst_case(sumo_steps) ->
     assert checked > 500
 
 
+def _at_rest(steps) -> float:
+    """The longest time (s) any vehicle of an episode's steps spent at rest."""
+    rest = sum((st.next.frame[:, 2] < 0.1) & st.next.snapshot.present for st in steps)
+    return float(rest.max()) * 0.1  # the small and tiny presets step 0.1 s
+
+
 @pytest.mark.slow
-def test_two_vehicles_at_rest_side_by_side_drive_through() -> None:
-    """The standstill the hidden-vehicle guard used to cause (small preset, ``idm-blind``, scenario
-    1000000: veh05 on the merge road and veh06 on lane 0 at rest side by side from 22 s): under the
-    standstill convention both pass the merge point, nobody collides and nobody stands for 10 s."""
+def test_the_standstill_and_what_creeping_past_the_guard_costs() -> None:
+    """small preset, ``idm-blind``, scenario 1000000: veh05 (merge road) and veh06 (lane 0) come to rest
+    side by side at the conflict zone and, under the strict guard (the default), stand there for the rest
+    of the episode; the standstill convention (creep_speed > 0) drives them through. But on highway-env's
+    ramp the same convention lets a shipped policy creep into a vehicle its state hides (held-out
+    scenario 10^9, PA-QMIX seed 3), which the strict guard avoids: why it is not the default."""
     small = get_preset("small")
-    policy = shielded(make_policy("idm-blind", scenario=small.scenario))
-    env = make_env(policy, small.scenario, small.reward, "sumo")
-    try:
-        steps = list(rollout(env, policy, 1_000_000))
-    finally:
-        env.close()
-    assert sum(st.next.collisions for st in steps) == 0
-    at_rest = sum((st.next.frame[:, 2] < 0.1) & st.next.snapshot.present for st in steps)
-    assert at_rest.max() * small.scenario.step_length < 10.0, at_rest
-    last = steps[-1].next.snapshot
+    sc = small.scenario
+    out = {}
+    for creep in (0.0, 5.0):
+        policy = shielded(
+            make_policy("idm-blind", scenario=sc), safety=SafetyConfig(creep_speed=creep)
+        )
+        env = make_env(policy, sc, small.reward, "sumo")
+        try:
+            out[creep] = list(rollout(env, policy, 1_000_000))
+        finally:
+            env.close()
+    for steps in out.values():
+        assert sum(st.next.collisions for st in steps) == 0
+    assert _at_rest(out[0.0]) > 15.0  # stood still from about 22 s to the end (40 s)
+    assert _at_rest(out[5.0]) < 10.0
+    last = out[5.0][-1].next.snapshot
     for i in (5, 6):  # arrived (left the network) or past the merge point
-        assert not last.present[i] or last.s[i] > small.scenario.merge_position, i
-    # The strict guard (no creeping) is what stood still: the test can fail.
-    strict = shielded(
-        make_policy("idm-blind", scenario=small.scenario), safety=SafetyConfig(creep_speed=0.0)
-    )
-    env = make_env(strict, small.scenario, small.reward, "sumo")
-    try:
-        steps = list(rollout(env, strict, 1_000_000))
-    finally:
-        env.close()
-    at_rest = sum((st.next.frame[:, 2] < 0.1) & st.next.snapshot.present for st in steps)
-    assert at_rest.max() * small.scenario.step_length > 10.0
+        assert not last.present[i] or last.s[i] > sc.merge_position, i
+    collisions = {}
+    for creep in (0.0, 5.0):
+        policy = shielded(
+            load_policy(policy_path("pa-qmix", seed=3).with_name("best.pt")),
+            safety=SafetyConfig(creep_speed=creep),
+        )
+        env = make_env(policy, sc, small.reward, "highway-native")
+        try:
+            collisions[creep] = run_episode(env, policy, 1_000_000_000)["collisions"]
+        finally:
+            env.close()
+    assert collisions == {0.0: 0, 5.0: 1}
 
 
 @pytest.mark.slow
