@@ -99,9 +99,14 @@ def _classify(task: tuple[str, int]) -> tuple[str, str, list[dict]]:
     return "sumo", label, classify_rows(rows, SMALL, "sumo", spec_of)
 
 
+def _cached(task: tuple, cache: Path) -> Path:
+    """Where ``task``'s finished evaluation is kept in ``cache``."""
+    return cache / ("-".join(map(str, task)) + ".json")
+
+
 def _run(job: tuple[tuple, Path | None]) -> tuple[str, str, list[dict]]:
     task, cache = job
-    done = cache / ("-".join(map(str, task)) + ".json") if cache else None
+    done = _cached(task, cache) if cache else None
     if done is not None and done.exists():  # finished by an earlier, interrupted run
         backend, label, rows = json.loads(done.read_text())
         return backend, label, rows
@@ -160,10 +165,13 @@ def build_shielded(n: int, workers: int, cache: Path | None = None) -> dict[str,
     tasks = [("evaluate", "highway-native", label, n, "shield") for label in SHIELDED_LABELS]
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
-    jobs = [(t, cache) for t in tasks]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, maxtasksperchild=1) as pool:
-        native = {label: r for _, label, r in pool.map(_run, jobs, chunksize=1)}
+    done = [t for t in tasks if cache is not None and _cached(t, cache).exists()]
+    jobs = [(t, cache) for t in tasks if t not in done]
+    native = {label: r for _, label, r in (_run((t, cache)) for t in done)}  # read back only
+    if jobs:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, maxtasksperchild=1) as pool:
+            native.update({label: r for _, label, r in pool.map(_run, jobs, chunksize=1)})
     shipped = json.loads(UNDER_SHIELD.read_text())
     first = shipped["config"]["seeds"][0]
     sumo = {
