@@ -82,6 +82,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="act in this process and learn in a second one (both cores; the fixed schedule of "
         "pamerge.parallel: another run than the sequential one, as reproducible)",
     )
+    t.add_argument(
+        "--envs",
+        type=int,
+        default=1,
+        metavar="K",
+        help="act K episodes at a time in K env processes with one batched network forward per step "
+        "(the block schedule of pamerge.vector; K > 1 is another run, resumed only with the same K; "
+        "with --parallel the fast path)",
+    )
     _add_shield(t, "train")
     sections = ", ".join(PRESET_SECTIONS)
     _add_set(
@@ -305,6 +314,7 @@ def _train(a: argparse.Namespace) -> None:
         episodes=a.episodes,
         progress=not a.no_progress,
         parallel=a.parallel,
+        envs=a.envs,
     )
     print(f"run written to {out} (metrics.csv, checkpoint.pt, policy.pt)")
 

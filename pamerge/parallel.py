@@ -74,6 +74,7 @@ from pamerge.runner import rollout
 from pamerge.safety import Shield
 from pamerge.seeds import episode_seed
 from pamerge.validation import Validator
+from pamerge.vector import VectorEnv, act_block
 
 __all__ = ["SCHEDULE", "sampling_rng", "train_parallel"]
 
@@ -308,7 +309,8 @@ def train_parallel(
     # The initial weights; then a mirror of the learning process's, taken after each episode's updates.
     learner = QMixLearner(sc, preset.model, tc, attention=attention)
     child_state: dict[str, Any] = {"learner": learner.state_dict()}
-    start, total_steps, rows, pending = 0, 0, [], None
+    start, total_steps, rows = 0, 0, []
+    pending: list[dict[str, Any]] = []  # acted episodes awaiting their updates, in index order
     if resumed is not None:
         ck = resumed.checkpoint
         learner.agent.load_state_dict(ck["agent"])
@@ -320,23 +322,29 @@ def train_parallel(
         }
         resumed.restore_rngs(rng)
         start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
-        pending = _from_checkpoint(ck.get("pending"), preset, out / CHECKPOINT)
+        # K = 1 checkpoints hold one pending episode (or None), K > 1 a list: the block just acted
+        held = ck.get("pending")
+        for p in held if isinstance(held, list) else [held]:
+            if p is not None:
+                pending.append(_from_checkpoint(p, preset, out / CHECKPOINT))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread per process: the two processes take the two cores
     env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
     shield = Shield(sc, preset.safety) if preset.safety.enabled else None
-    actor = EpsilonGreedyActor(learner, rng, shield=shield)
+    actors = [EpsilonGreedyActor(learner, rng, shield=shield) for _ in range(run.envs)]
+    actor = actors[0]
     validator = Validator(out, run, env, learner, total, resumed)
     t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
-    bar = tqdm(
-        total=total, initial=start, disable=not progress, desc=f"{algo} seed {seed} (parallel)"
-    )
+    desc = f"{algo} seed {seed} (parallel" + (f", envs {run.envs})" if run.envs > 1 else ")")
+    bar = tqdm(total=total, initial=start, disable=not progress, desc=desc)
     proc = _LearningProcess(preset, attention, seed, child_state)
+    venv = None
 
     def checkpoint(next_episode: int) -> None:
         name = replay_name(next_episode)
         proc.send("save", str(out / name))
         learner_state, sampling = proc.receive("saved")
+        held = [_to_checkpoint(p) for p in pending]
         payload = checkpoint_payload(
             run,
             episode=next_episode,
@@ -348,75 +356,125 @@ def train_parallel(
             replay_file=name,
             best=validator.best,
             rng=rng,
-            pending=_to_checkpoint(pending),
+            pending=held if run.envs > 1 else (held[0] if held else None),
             sampling_rng=sampling,
         )
         write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 
-    k, inflight = start, None
+    def load(weights: dict[str, Any]) -> None:
+        learner.agent.load_state_dict(weights["agent"])
+        learner.mixer.load_state_dict(weights["mixer"])
+
+    def validate(checks: list[tuple[int, dict[str, Any]]], last: dict[str, Any] | None) -> None:
+        """The checks due (after episode ``e``: the weights after its updates), then the newest weights."""
+        for done, weights in checks:
+            if weights is not last:
+                load(weights)
+            validator.check(done)
+        if checks and checks[-1][1] is not last and last is not None:
+            load(last)
+
+    k, inflight = start, []
     try:
+        if run.envs > 1:
+            venv = VectorEnv(sc, preset.reward, run.backend, seed, run.envs)
         while k < total or pending or inflight:
-            # -- sync: take the weights of the finished updates, hand over the episode just acted -----
-            validate_done = None
-            if inflight is not None:
-                episode, losses, weights, stats = proc.receive("learned")
-                learner.agent.load_state_dict(weights["agent"])
-                learner.mixer.load_state_dict(weights["mixer"])
-                rows.append(with_updates(inflight, losses, stats))
+            # -- sync: take the weights of the finished updates, hand over the episodes just acted ----
+            checks: list[tuple[int, dict[str, Any]]] = []
+            last = None
+            if inflight:
+                for row in inflight:
+                    episode, losses, weights, stats = proc.receive("learned")
+                    rows.append(with_updates(row, losses, stats))
+                    last = weights
+                    if validator.due(episode + 1):
+                        checks.append((episode + 1, weights))
+                load(last)
                 write_metrics(out, rows)
-                inflight = None
-                if validator.due(episode + 1):
-                    validate_done = episode + 1
+                inflight = []
             # The checkpoint is taken here, between two episodes' updates, also at the end (k == total): a run
             # continued with more --episodes is then the one an uninterrupted longer run would have been.
-            if pending is not None and (k % tc.checkpoint_every == 0 or k == total) and k > start:
-                if validate_done is not None:  # before the checkpoint, so that it holds the check
-                    validator.check(validate_done)
-                    validate_done = None
+            crossed = any((p["episode"] + 1) % tc.checkpoint_every == 0 for p in pending)
+            if pending and (crossed or k == total) and k > start:
+                validate(checks, last)  # before the checkpoint, so that it holds the check
+                checks = []
                 checkpoint(k)
-            if pending is not None:
+            for p in pending:
                 proc.send(
                     "learn",
-                    pending["episode"],
-                    pending["records"],
-                    pending["n_updates"],
-                    learning_rate(pending["episode"], tc, total),
-                    target_update_due(pending["episode"], tc),
+                    p["episode"],
+                    p["records"],
+                    p["n_updates"],
+                    learning_rate(p["episode"], tc, total),
+                    target_update_due(p["episode"], tc),
                 )
-                inflight, pending = pending["row"], None
-            if validate_done is not None:  # while the learner works
-                validator.check(validate_done)
+            inflight, pending = [p["row"] for p in pending], []
+            validate(checks, last)  # while the learner works
             if k >= total:
                 continue
-            # -- act one episode with the weights of now ------------------------------------------
-            eps = actor.epsilon = epsilon(k, tc)
-            ep_seed = episode_seed(seed, k)
-            local = ReplayBuffer(
-                sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions, masks=shield is not None
-            )
-            focus = EpisodeAttention()
-            n_updates, j = 0, -1
-            actor.begin_episode()
-            for step in rollout(env, actor, ep_seed):
-                focus.add(step.decision.attention, neighbour_masks(step.state))
-                j = local.add_step(k, step, j, **actor.masks(step))
-                total_steps += 1
-                # The learner will hold every step acted so far: the sequential loop's count of stored
-                # transitions at this step.
-                if update_due(total_steps, total_steps, tc):
-                    n_updates += 1
-            m = env.episode_metrics()
-            row = episode_row(k, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
-            row |= actor.shield_row()
-            pending = {"episode": k, "records": local.records(), "n_updates": n_updates, "row": row}
-            bar.update(1)
-            bar.set_postfix(
-                reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}"
-            )
-            k += 1
+            # -- act one episode (K envs: one block of episodes) with the weights of now ---------------
+            if venv is None:
+                eps = actor.epsilon = epsilon(k, tc)
+                ep_seed = episode_seed(seed, k)
+                local = ReplayBuffer(
+                    sc.max_steps + 2,
+                    sc.n_vehicles,
+                    sc.window,
+                    sc.n_actions,
+                    masks=shield is not None,
+                )
+                focus = EpisodeAttention()
+                n_updates, j = 0, -1
+                actor.begin_episode()
+                for step in rollout(env, actor, ep_seed):
+                    focus.add(step.decision.attention, neighbour_masks(step.state))
+                    j = local.add_step(k, step, j, **actor.masks(step))
+                    total_steps += 1
+                    # The learner will hold every step acted so far: the sequential loop's count of
+                    # stored transitions at this step.
+                    if update_due(total_steps, total_steps, tc):
+                        n_updates += 1
+                m = env.episode_metrics()
+                row = episode_row(k, ep_seed, m, focus.result(), eps, time.perf_counter() - t_start)
+                row |= actor.shield_row()
+                pending = [
+                    {"episode": k, "records": local.records(), "n_updates": n_updates, "row": row}
+                ]
+                _show(bar, m, eps)
+                k += 1
+                continue
+            block = [
+                (e, episode_seed(seed, e), epsilon(e, tc))
+                for e in range(k, min(k + run.envs, total))
+            ]
+            buffer = (sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions, shield is not None)
+            acted = act_block(venv, actors, block, buffer)
+            ended = max(a.ended for a in acted)  # a block's rows share its end: wall_time grows
+            for a in acted:
+                n_updates = 0
+                for _ in range(a.steps):  # the run's step count, in episode-index order
+                    total_steps += 1
+                    if update_due(total_steps, total_steps, tc):
+                        n_updates += 1
+                wall = ended - t_start
+                row = episode_row(a.episode, a.seed, a.metrics, a.attention, a.epsilon, wall)
+                row |= a.shield
+                pending.append(
+                    {"episode": a.episode, "records": a.records, "n_updates": n_updates, "row": row}
+                )
+                _show(bar, a.metrics, a.epsilon)
+            k += len(block)
     finally:
+        if venv is not None:
+            venv.close()
         proc.close()
         env.close()
         bar.close()
         torch.set_num_threads(threads)
     save_checkpoint(out / POLICY, policy_payload(run, learner.agent, learner.mixer, total, "final"))
+
+
+def _show(bar: tqdm, m: dict[str, float], eps: float) -> None:
+    """One episode acted, on the progress bar."""
+    bar.update(1)
+    bar.set_postfix(reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{eps:.2f}")

@@ -231,6 +231,13 @@ class EpsilonGreedyActor:
         q, att = self.learner.agent.decide_with_attention(torch.from_numpy(state.obs))
         q = q.numpy()  # (N, A), = learner.q_values(state.obs) bit for bit
         attention = None if att is None else {k: v.numpy() for k, v in att.items()}
+        return self.choose(state, q, attention)
+
+    def choose(
+        self, state: Any, q: np.ndarray, attention: dict[str, np.ndarray] | None
+    ) -> Decision:
+        """:meth:`act` given the online values ``q`` ``(N, A)`` (and attention) of ``state``, computed
+        elsewhere: batched acting (:mod:`pamerge.vector`) runs one forward for several envs' agents."""
         if self.shield is None:
             return Decision(epsilon_greedy(q, state.alive, self.epsilon, self.rng), q, attention)
         allowed, check = self._checked(state)

@@ -217,12 +217,17 @@ class RunConfig:
     backend: str
     schedule: str = SEQUENTIAL
     """:data:`SEQUENTIAL` or :data:`PARALLEL`."""
+    envs: int = 1
+    """Environments acted in lockstep (``--envs K``, :mod:`pamerge.vector`); ``config.json`` records
+    ``"envs"`` only when it is not 1 (K > 1 is another schedule)."""
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(
                 f"schedule = {self.schedule!r} is invalid: choose one of {list(SCHEDULES)}"
             )
+        if isinstance(self.envs, bool) or not isinstance(self.envs, int) or self.envs < 1:
+            raise ValueError(f"envs = {self.envs!r:.40} is invalid: must be an integer >= 1")
 
     def to_json(self) -> dict[str, Any]:
         """The record as written (``config.json``, and ``checkpoint.pt``'s ``config``)."""
@@ -234,6 +239,8 @@ class RunConfig:
         }
         if self.schedule != SEQUENTIAL:
             record["schedule"] = self.schedule
+        if self.envs != 1:
+            record["envs"] = self.envs
         return record
 
     @classmethod
@@ -246,6 +253,7 @@ class RunConfig:
                 int(record["seed"]),
                 str(record["backend"]),
                 str(record.get("schedule", SEQUENTIAL)),
+                int(record.get("envs", 1)),
             )
         except (KeyError, TypeError, AttributeError) as err:
             raise ValueError(f"not a run configuration ({type(err).__name__}: {err})") from None
@@ -275,6 +283,9 @@ class RunConfig:
                 f"--resume: the run in {folder} was trained with a different {base!r} preset; "
                 f"resume with the same options: {options}"
             )
+        if any(d.key == "envs" for d in diffs):
+            was = next(d.recorded for d in diffs if d.key == "envs")
+            return f"--resume: the run in {folder} was trained with --envs {was}; resume it with --envs {was}"
         if any(d.key == "schedule" for d in diffs):
             was = "with" if self.schedule == SEQUENTIAL else "without"
             return f"--resume: the run in {folder} was trained {was} --parallel; resume it {was} --parallel"
@@ -305,6 +316,7 @@ def _normalised(record: Any) -> Any:
     if not isinstance(record, dict):
         return record
     record.setdefault("schedule", SEQUENTIAL)
+    record.setdefault("envs", 1)
     if _readable_preset(record):
         record["preset"] = json.loads(json.dumps(Preset.from_dict(record["preset"]).to_dict()))
     # else: not a readable preset, and the leaves say what does not match
@@ -461,6 +473,8 @@ def policy_payload(
     }
     if run.schedule != SEQUENTIAL:
         payload["schedule"] = run.schedule
+    if run.envs != 1:
+        payload["envs"] = run.envs
     return payload
 
 
@@ -788,9 +802,16 @@ def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
             f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot resume"
         )
     _check_replay_header(replay_file, run)
-    # A two-process checkpoint may hold an acted episode whose updates (and row) are not done yet.
+    # A two-process checkpoint may hold an acted episode (with --envs, a list: a block of them) whose
+    # updates (and rows) are not done yet.
     pending = ck.get("pending")
-    done = int(ck["episode"]) - (1 if pending else 0)  # episodes whose row and updates are complete
+    if isinstance(pending, list):
+        pending = pending[-1] if pending else None
+        done = int(ck["episode"]) - len(ck["pending"])
+    else:
+        done = int(ck["episode"]) - (
+            1 if pending else 0
+        )  # episodes whose row and updates are complete
     rows = _resume_rows(folder / METRICS, done, "<", ("episode", "wall_time"))
     if [int(r["episode"]) for r in rows] != list(range(done)):
         have = f"{len(rows)} rows" if (folder / METRICS).exists() else "no file"

@@ -2,11 +2,12 @@
 
 :func:`train` checks its arguments and the run folder (for ``resume=True``: that the folder's run is
 this configuration, schedule included), then runs one of two schedules: the sequential loop below, or
-acting and learning in two processes (:mod:`pamerge.parallel`). The sequential loop reads top to
-bottom: set up (or resume), then for each episode act ε-greedily, store the transitions, update every
-``update_every`` steps (:func:`~pamerge.qmix.update_due`), refresh the targets every
-``target_update_episodes`` episodes, log a row of ``metrics.csv``, validate (keeping ``best.pt``) and
-checkpoint every ``checkpoint_every`` episodes.
+acting and learning in two processes (:mod:`pamerge.parallel`), each of them also with K environments
+acted in lockstep (``--envs K``, :mod:`pamerge.vector`, whose docstring gives that schedule; the
+sequential one is :func:`_train_blocks` here). The sequential loop reads top to bottom: set up (or
+resume), then for each episode act ε-greedily, store the transitions, update every ``update_every``
+steps (:func:`~pamerge.qmix.update_due`), refresh the targets every ``target_update_episodes`` episodes,
+log a row of ``metrics.csv``, validate (keeping ``best.pt``) and checkpoint every ``checkpoint_every`` episodes.
 
 With ``preset.safety.enabled`` (``pamerge train --shield``) the agents act under the safety shield
 (:mod:`pamerge.safety`): the ε-greedy choice is made among the actions it allows, the replay stores each
@@ -25,6 +26,7 @@ it bootstraps. Episode scenario seeds come from :func:`pamerge.seeds.episode_see
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import time
 from pathlib import Path
@@ -39,7 +41,7 @@ from pamerge.checkpoint import check_writable_dir, save_checkpoint
 from pamerge.config import PRESETS, Preset, get_preset
 from pamerge.env import MergeEnv
 from pamerge.env_checks import short
-from pamerge.parallel import train_parallel
+from pamerge.parallel import sampling_rng, train_parallel
 from pamerge.qmix import (
     EpsilonGreedyActor,
     QMixLearner,
@@ -75,6 +77,7 @@ from pamerge.runner import rollout
 from pamerge.safety import Shield
 from pamerge.seeds import TRAIN_SEED_LIMIT, check_seed, episode_seed
 from pamerge.validation import Validator
+from pamerge.vector import VectorEnv, act_block, check_envs
 
 __all__ = ["train", "episode_seed", "TRAIN_SEED_LIMIT", "TrainingDiverged", "CSV_COLUMNS"]
 
@@ -93,6 +96,7 @@ def train(
     episodes: int | None = None,
     progress: bool = True,
     parallel: bool = False,
+    envs: int = 1,
 ) -> Path:
     """Train and return the run folder. ``preset``: a :class:`~pamerge.config.Preset` or a preset name;
     ``episodes`` (an integer) overrides ``preset.train.episodes`` (total, not extra).
@@ -103,16 +107,21 @@ def train(
     would rebuild its preset) and at most ``episodes`` episodes done. Raises :class:`TrainingDiverged`
     on a NaN loss. ``parallel=True`` acts in this process and learns in a second one, on the fixed
     schedule of :mod:`pamerge.parallel` (another run than the sequential one of the same seed, as
-    reproducible).
+    reproducible). ``envs=K > 1`` acts K episodes at a time in K env processes with one batched forward
+    per step, on the block schedule of :mod:`pamerge.vector` (another run again; resumed only with the
+    same ``envs``).
     """
     preset = _check_preset(preset)
     get_algorithm(algo)
-    run = RunConfig(preset, algo, check_seed(seed), backend, PARALLEL if parallel else SEQUENTIAL)
+    envs = check_envs(envs)
+    run = RunConfig(
+        preset, algo, check_seed(seed), backend, PARALLEL if parallel else SEQUENTIAL, envs
+    )
     total = _check_episodes(episodes if episodes is not None else preset.train.episodes)
     out = _check_out(out)
     _check_replay_fits(preset)
-    if parallel:
-        _check_parallel(preset)
+    if parallel or envs > 1:
+        _check_parallel(preset, "--parallel" if parallel else "--envs")
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not later
         check_writable_dir(out)
     # One training per run folder at a time, for the whole run (two would mix their files).
@@ -125,7 +134,10 @@ def train(
         if resumed is None:
             out.mkdir(parents=True, exist_ok=True)
             write_config(out, run)
-        loop = train_parallel if parallel else _train_sequential
+        if parallel:
+            loop = train_parallel
+        else:
+            loop = _train_blocks if envs > 1 else _train_sequential
         loop(run, out, total, resumed=resumed, progress=progress)
     return out
 
@@ -172,13 +184,13 @@ def _check_replay_fits(preset: Preset) -> None:
         )
 
 
-def _check_parallel(preset: Preset) -> None:
-    """The two-process schedule hands the learner one whole episode at a time: its replay must hold one
-    (the sequential loop's ring takes any ``buffer_size``, overwriting within an episode)."""
+def _check_parallel(preset: Preset, option: str = "--parallel") -> None:
+    """The two-process and the block schedules hand the replay one whole episode at a time: it must hold
+    one (the sequential loop's ring takes any ``buffer_size``, overwriting within an episode)."""
     sc, tc = preset.scenario, preset.train
     if tc.buffer_size < sc.max_steps + 2:
         raise ValueError(
-            f"train.buffer_size = {tc.buffer_size} is invalid with parallel (--parallel): the replay "
+            f"train.buffer_size = {tc.buffer_size} is invalid with {option}: the replay "
             f"must hold one whole episode, >= scenario.max_steps + 2 = {sc.max_steps + 2} records"
         )
 
@@ -280,6 +292,115 @@ def _train_sequential(
             else:
                 write_metrics(out, rows)
     finally:
+        env.close()
+        bar.close()
+        torch.set_num_threads(threads)
+    payload = policy_payload(run, learner.agent, learner.mixer, total, "final")
+    save_checkpoint(out / POLICY, payload)
+
+
+def _train_blocks(
+    run: RunConfig, out: Path, total: int, *, resumed: Resumed | None, progress: bool
+) -> None:
+    """:func:`train` with K envs in lockstep and no second process: blocks of K episodes acted with the
+    same weights, then each episode's updates in index order (:mod:`pamerge.vector`'s schedule)."""
+    preset, algo, seed, k_envs = run.preset, run.algo, run.seed, run.envs
+    sc, tc = preset.scenario, preset.train
+    # -- set up: networks, replay, RNGs (fresh, or restored from the last checkpoint) ---------------
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)  # exploration
+    sampling = sampling_rng(seed)  # replay sampling
+    learner = QMixLearner(sc, preset.model, tc, attention=get_algorithm(algo).attention)
+    shield = Shield(sc, preset.safety) if preset.safety.enabled else None
+    replay = ReplayBuffer(
+        tc.buffer_size, sc.n_vehicles, sc.window, sc.n_actions, masks=shield is not None
+    )
+    start, total_steps, rows = 0, 0, []
+    if resumed is not None:
+        learner.load_state_dict(resumed.checkpoint["learner"])
+        replay = load_replay(resumed.replay_file)
+        resumed.restore_rngs(rng)
+        sampling.bit_generator.state = json.loads(resumed.checkpoint["sampling_rng"])
+        start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
+    env = MergeEnv(sc, preset.reward, run.backend, seed=seed)  # validation's
+    actors = [EpsilonGreedyActor(learner, rng, shield=shield) for _ in range(k_envs)]
+    validator = Validator(out, run, env, learner, total, resumed)
+    buffer = (sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions, shield is not None)
+    t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
+
+    def checkpoint(next_episode: int) -> None:
+        name = replay_name(next_episode)
+        save_replay(out / name, replay)
+        payload = checkpoint_payload(
+            run,
+            episode=next_episode,
+            episodes=total,
+            total_steps=total_steps,
+            agent=learner.agent,
+            mixer=learner.mixer,
+            learner=learner.state_dict(),
+            replay_file=name,
+            best=validator.best,
+            rng=rng,
+            sampling_rng=json.dumps(sampling.bit_generator.state),
+        )
+        write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the sequential loop: one torch thread
+    bar = tqdm(
+        total=total, initial=start, disable=not progress, desc=f"{algo} seed {seed} (envs {k_envs})"
+    )
+    venv = None
+    try:
+        venv = VectorEnv(sc, preset.reward, run.backend, seed, k_envs)
+        for b0 in range(start, total, k_envs):
+            # -- one block: K episodes in lockstep, the same weights --------------------------------
+            block = [
+                (e, episode_seed(seed, e), epsilon(e, tc))
+                for e in range(b0, min(b0 + k_envs, total))
+            ]
+            acted = act_block(venv, actors, block, buffer)
+            # -- its episodes in index order: store, learn, log, validate ---------------------------
+            for a in acted:
+                replay.extend(a.records)
+                learner.set_lr(learning_rate(a.episode, tc, total))
+                losses: list[float] = []
+                for _ in range(a.steps):
+                    total_steps += 1
+                    if update_due(total_steps, total_steps, tc):
+                        loss = learner.update(
+                            replay.sample(tc.batch_size, sampling), tc.reward_scale
+                        )
+                        if not np.isfinite(loss):
+                            ckpt = out / CHECKPOINT
+                            kept = ckpt if ckpt.exists() else "(none written yet)"
+                            raise TrainingDiverged(
+                                f"the loss became {loss} in the updates of episode {a.episode}; "
+                                f"stopped. The last good checkpoint is kept in {kept}; try a lower "
+                                f"lr or a reward_scale < 1"
+                            )
+                        losses.append(loss)
+                if target_update_due(a.episode, tc):
+                    learner.update_target()
+                m = a.metrics
+                wall = time.perf_counter() - t_start
+                row = episode_row(a.episode, a.seed, m, a.attention, a.epsilon, wall)
+                rows.append(with_updates(row | a.shield, losses))
+                bar.update(1)
+                bar.set_postfix(
+                    reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{a.epsilon:.2f}"
+                )
+                if validator.due(a.episode + 1):
+                    validator.check(a.episode + 1)
+            end = acted[-1].episode + 1
+            if any((a.episode + 1) % tc.checkpoint_every == 0 for a in acted) or end == total:
+                checkpoint(end)
+            else:
+                write_metrics(out, rows)
+    finally:
+        if venv is not None:
+            venv.close()
         env.close()
         bar.close()
         torch.set_num_threads(threads)
