@@ -31,12 +31,26 @@ timed episodes those of the late, dominant part of training. The printout says w
 It also projects ``pamerge train --parallel`` (:mod:`pamerge.parallel`): acting and validation in one
 process, the updates in the other, overlapped, so a run takes ``episodes x max(acting, learning)`` per
 episode (the transfers between the processes, a few ms per episode, are left out).
+
+**Batched acting, ``--envs K``** (:mod:`pamerge.vector`; ``--envs 1 2 4 8`` times each K): the same
+epsilon-greedy acting in blocks of K episodes in K env processes, one batched forward per step, the
+K values timed side by side in alternating rounds (one set of worker processes per K, kept across rounds).
+Its CPU seconds are this process's (the forward, the transfers, the replay writes) plus the workers'
+(``/proc/PID/stat``), so ``env steps/s per acting CPU second`` projects the acting side on one quiet
+core; wall-clock steps/s are printed beside (both cores, and whatever else the machine runs). "Idle env
+slots" is the share of a block's K x (longest episode) steps in which an env had finished its episode
+and waited for the block's longest one. The projections on 2 cores, per episode, with ``a`` the acting
+side's CPU seconds (all its processes), ``m`` this process's share of it (one process: at most one core)
+and ``l`` the learning's: ``--envs K`` alone ``max(m, a / 2) + l`` (the workers step on both cores, then
+the updates run), ``--parallel --envs K`` ``max(l, m, (a + l) / 2)`` (both sides share the two cores;
+the learning process is one thread).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import resource
 import time
 from collections.abc import Sequence
@@ -53,6 +67,7 @@ from pamerge.policies import load_policy
 from pamerge.qmix import EpsilonGreedyActor, QMixLearner
 from pamerge.replay import ReplayBuffer
 from pamerge.runner import rollout
+from pamerge.vector import VectorEnv, act_block
 
 LEARNERS = ("previous", "current")
 """The two updates timed side by side (see the module docstring)."""
@@ -165,6 +180,104 @@ def act(preset: Preset, learner: QMixLearner, eps: float, steps: int) -> Acting:
     return Acting(
         done, time.process_time() - t0, actor.seconds, write_s, ep_lengths, present, replay
     )
+
+
+@dataclasses.dataclass
+class EnvsActing:
+    """What acting with K envs measured (CPU seconds of this process and of the workers, wall seconds)."""
+
+    k: int
+    steps: int
+    main_s: float
+    worker_s: float
+    wall_s: float
+    ep_lengths: list[int]
+    idle: float
+
+    @property
+    def cpu_rate(self) -> float:
+        """Environment steps per CPU second of the acting side (this process and its K workers)."""
+        return self.steps / (self.main_s + self.worker_s)
+
+
+def _proc_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def act_envs(
+    preset: Preset,
+    learner: QMixLearner,
+    eps: float,
+    steps: int,
+    venv: VectorEnv,
+    first_episode: int,
+    into: EnvsActing,
+) -> int:
+    """Blocks of ``venv.n`` episodes (scenario seeds ``first_episode, ...``) acted in lockstep until
+    ``steps`` env steps are done, added to ``into``; returns the next episode number."""
+    sc = preset.scenario
+    k = venv.n
+    rng = np.random.default_rng(first_episode)
+    actors = [EpsilonGreedyActor(learner, rng, eps) for _ in range(k)]
+    buffer = (sc.max_steps + 2, sc.n_vehicles, sc.window, sc.n_actions, False)
+    workers = sum(_proc_cpu_seconds(p) for p in venv.pids)
+    cpu, wall, done, ep = time.process_time(), time.perf_counter(), 0, first_episode
+    slots = idle = 0
+    while done < steps:
+        acted = act_block(venv, actors, [(ep + i, ep + i, eps) for i in range(k)], buffer)
+        lengths = [a.steps for a in acted]
+        done += sum(lengths)
+        slots += k * max(lengths)
+        idle += k * max(lengths) - sum(lengths)
+        into.ep_lengths += lengths
+        ep += k
+    into.main_s += time.process_time() - cpu
+    into.wall_s += time.perf_counter() - wall
+    into.worker_s += sum(_proc_cpu_seconds(p) for p in venv.pids) - workers
+    into.steps += done
+    into.idle = (into.idle * (into.steps - done) + idle / max(slots, 1) * done) / into.steps
+    return ep
+
+
+def time_envs(
+    preset: Preset, learner: QMixLearner, eps: float, steps: int, ks: Sequence[int], rounds: int
+) -> dict[int, EnvsActing]:
+    """:func:`act_envs` for each K in ``ks``, ``steps`` env steps each, in ``rounds`` alternating rounds."""
+    sc = preset.scenario
+    venvs = {}
+    out = {k: EnvsActing(k, 0, 0.0, 0.0, 0.0, [], 0.0) for k in ks}
+    try:
+        for k in ks:
+            venvs[k] = VectorEnv(sc, preset.reward, "sumo", 0, k)
+        nxt = dict.fromkeys(ks, 0)
+        for _ in range(rounds):
+            for k in ks:
+                nxt[k] = act_envs(preset, learner, eps, steps // rounds, venvs[k], nxt[k], out[k])
+    finally:
+        for v in venvs.values():
+            v.close()
+    return out
+
+
+def envs_projection(
+    preset: Preset, acting: Acting, envs: EnvsActing, cur: Projection
+) -> tuple[float, float, str]:
+    """Projected runs (s) with ``--envs K`` and ``--parallel --envs K`` from the measured rates (module
+    docstring), and which side sets the pace of the second."""
+    tc = preset.train
+    ep_len = (
+        float(np.mean(acting.ep_lengths)) if acting.ep_lengths else float(preset.scenario.max_steps)
+    )
+    validation = cur.acting_ep - ep_len / acting.rate  # per episode, in this process
+    a = ep_len / envs.cpu_rate + validation
+    m = ep_len * envs.main_s / envs.steps + validation
+    learn = cur.learning_ep
+    seq = tc.episodes * (max(m, a / 2) + learn) + cur.compile_s
+    par_ep = max(learn, m, (a + learn) / 2)
+    pace = "learning" if par_ep == learn else ("acting (this process)" if par_ep == m else "both")
+    return seq, tc.episodes * par_ep + cur.compile_s, pace
 
 
 def time_updates(
@@ -302,6 +415,41 @@ def _report(
     )
 
 
+def _report_envs(
+    name: str, preset: Preset, acting: Acting, envs: dict[int, EnvsActing], cur: Projection
+) -> list[list[object]]:
+    """The ``--envs K`` rows of one preset, K = 1 (today's in-process acting) first."""
+    rows: list[list[object]] = [
+        [
+            name,
+            1,
+            acting.rate,
+            float("nan"),
+            "100%",
+            "-",
+            cur.total / 60,
+            cur.parallel_total / 60,
+            cur.pace,
+        ]
+    ]
+    for k, e in envs.items():
+        seq, par, pace = envs_projection(preset, acting, e, cur)
+        rows.append(
+            [
+                name,
+                k,
+                e.cpu_rate,
+                e.steps / e.wall_s,
+                f"{e.main_s / (e.main_s + e.worker_s):.0%}",
+                f"{e.idle:.0%}",
+                seq / 60,
+                par / 60,
+                pace,
+            ]
+        )
+    return rows
+
+
 def projection_rows(name: str, preset: Preset, proj: dict) -> list[list[object]]:
     """The side-by-side rows of one preset: sequential and ``--parallel``, previous beside current."""
     prev, cur = proj["previous"], proj["current"]
@@ -348,7 +496,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="a trained policy.pt/best.pt whose utility network acts (trained-length episodes)",
     )
+    ap.add_argument(
+        "--envs",
+        type=int,
+        nargs="+",
+        default=[],
+        metavar="K",
+        help="also time batched acting over K envs (pamerge.vector) and project --envs K, e.g. 2 4 8",
+    )
     a = ap.parse_args(argv)
+    if a.envs and min(a.envs) < 1:
+        raise SystemExit(f"--envs {' '.join(map(str, a.envs))}: every K must be >= 1")
     if min(a.steps, a.updates, a.rounds) < 1:
         raise SystemExit(
             f"--steps {a.steps}, --updates {a.updates} and --rounds {a.rounds} must be >= 1"
@@ -356,6 +514,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     eps = a.eps if a.eps is not None else (0.05 if a.policy else 0.3)
     rows: list[list[object]] = []
+    env_rows: list[list[object]] = []
     for name in a.preset:
         preset = get_preset(name)
         acting = act(preset, _actor_learner(preset, a.algo, a.policy), eps, a.steps)
@@ -374,6 +533,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         }
         _report(name, preset, a, acting, proj)
         rows += projection_rows(name, preset, proj)
+        if a.envs:
+            learner = _actor_learner(preset, a.algo, a.policy)
+            envs = time_envs(preset, learner, eps, a.steps, a.envs, a.rounds)
+            env_rows += _report_envs(name, preset, acting, envs, proj["current"])
         print()
     print(
         f"side by side: previous update (reference loss, multi-tensor AdamW) and current, one run, "
@@ -391,6 +554,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("pace (previous / current)", "<25"),
     ]
     print(table(columns, rows))
+    if env_rows:
+        print(
+            f"\nbatched acting (--envs K), the current update, {a.algo}; K = 1 is today's in-process "
+            "loop (sequential / --parallel above)"
+        )
+        env_columns = [
+            ("preset", "<7"),
+            ("K", ">3"),
+            ("steps/s per acting CPU s", ">24.0f"),
+            ("wall steps/s", ">12.0f"),
+            ("this process", ">12"),
+            ("idle env slots", ">14"),
+            ("--envs K (min)", ">14.1f"),
+            ("--parallel --envs K (min)", ">25.1f"),
+            ("pace (--parallel)", "<22"),
+        ]
+        print(table(env_columns, env_rows))
     print(f"{'peak RSS (MiB)':42s} {peak_rss_mib():10.0f}")
     return 0
 

@@ -322,11 +322,11 @@ def train_parallel(
         }
         resumed.restore_rngs(rng)
         start, total_steps, rows = resumed.episode, resumed.total_steps, resumed.rows
-        # K = 1 checkpoints hold one pending episode (or None), K > 1 a list: the block just acted
-        held = ck.get("pending")
-        for p in held if isinstance(held, list) else [held]:
-            if p is not None:
-                pending.append(_from_checkpoint(p, preset, out / CHECKPOINT))
+        # K = 1 checkpoints hold one pending episode (or None), K > 1 the block just acted (a list)
+        held = ck.get("pending_block") if run.envs > 1 else [ck.get("pending")]
+        if not isinstance(held, list):
+            raise CheckpointError(f"{out / CHECKPOINT} holds no pending block; it is damaged")
+        pending = [_from_checkpoint(p, preset, out / CHECKPOINT) for p in held if p is not None]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread per process: the two processes take the two cores
     env = MergeEnv(sc, preset.reward, run.backend, seed=seed)
@@ -356,8 +356,8 @@ def train_parallel(
             replay_file=name,
             best=validator.best,
             rng=rng,
-            pending=held if run.envs > 1 else (held[0] if held else None),
             sampling_rng=sampling,
+            **({"pending_block": held} if run.envs > 1 else {"pending": held[0] if held else None}),
         )
         write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 

@@ -802,16 +802,14 @@ def resume_from(folder: Path | str, run: RunConfig, total: int) -> Resumed:
             f"replay file {replay_file} (named by checkpoint.pt) is missing; the run cannot resume"
         )
     _check_replay_header(replay_file, run)
-    # A two-process checkpoint may hold an acted episode (with --envs, a list: a block of them) whose
-    # updates (and rows) are not done yet.
-    pending = ck.get("pending")
-    if isinstance(pending, list):
-        pending = pending[-1] if pending else None
-        done = int(ck["episode"]) - len(ck["pending"])
+    # A two-process checkpoint may hold an acted episode (with --envs, pending_block: a list of them)
+    # whose updates (and rows) are not done yet; done counts the episodes whose rows are complete.
+    pending, block = ck.get("pending"), ck.get("pending_block")
+    if isinstance(block, list):
+        pending = block[-1] if block else None
+        done = int(ck["episode"]) - len(block)
     else:
-        done = int(ck["episode"]) - (
-            1 if pending else 0
-        )  # episodes whose row and updates are complete
+        done = int(ck["episode"]) - (1 if pending else 0)
     rows = _resume_rows(folder / METRICS, done, "<", ("episode", "wall_time"))
     if [int(r["episode"]) for r in rows] != list(range(done)):
         have = f"{len(rows)} rows" if (folder / METRICS).exists() else "no file"

@@ -170,13 +170,27 @@ class VectorEnv:
             self.close()
             raise
 
+    @property
+    def pids(self) -> list[int]:
+        """The worker processes' ids, env by env (benchmarks read their CPU time)."""
+        return [p.pid for p in self._procs]
+
     def send_reset(self, i: int, episode: int, seed: int) -> None:
         """Start episode ``episode`` (scenario ``seed``) in env ``i``."""
-        self._conns[i].send(("reset", episode, seed))
+        self._send(i, ("reset", episode, seed))
 
     def send_step(self, i: int, actions: np.ndarray) -> None:
         """Step env ``i`` with ``(N,)`` actions (-1 for none)."""
-        self._conns[i].send(("step", actions))
+        self._send(i, ("step", actions))
+
+    def _send(self, i: int, msg: tuple[Any, ...]) -> None:
+        try:
+            self._conns[i].send(msg)
+        except (BrokenPipeError, ConnectionError):
+            self._procs[i].join(timeout=5)
+            raise EnvWorkerError(
+                f"env {i}'s worker process died (exit code {self._procs[i].exitcode})"
+            ) from None
 
     def receive(self, i: int) -> tuple[SlotState, dict[str, float] | None]:
         """Env ``i``'s state after its last request, and the episode's metrics once it is over."""
