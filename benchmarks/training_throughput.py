@@ -251,6 +251,7 @@ def time_envs(
     try:
         for k in ks:
             venvs[k] = VectorEnv(sc, preset.reward, "sumo", 0, k)
+            _warm_up(venvs[k], learner, sc.n_vehicles)
         nxt = dict.fromkeys(ks, 0)
         for _ in range(rounds):
             for k in ks:
@@ -259,6 +260,24 @@ def time_envs(
         for v in venvs.values():
             v.close()
     return out
+
+
+def _warm_up(venv: VectorEnv, learner: QMixLearner, n: int) -> None:
+    """Outside the timing: each worker's first steps (numba loads its compiled kernels) and the agent
+    network's trace of every row count a batched forward uses (:func:`pamerge.vector.batched_values`)."""
+    for i in range(venv.n):
+        venv.send_reset(i, 0, 10**6 + i)
+        venv.receive(i)
+        for _ in range(3):
+            venv.send_step(i, np.full(n, -1))
+            venv.receive(i)
+    obs_dim = learner.agent.obs_dim
+    rows = 2
+    while True:
+        learner.agent.decide_with_attention(torch.zeros(min(rows, n * venv.n), obs_dim))
+        if rows >= n * venv.n:
+            break
+        rows *= 2
 
 
 def envs_projection(

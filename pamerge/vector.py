@@ -2,9 +2,12 @@
 
 ``pamerge train --envs K`` (``train(..., envs=K)``), alone or with ``--parallel``. libsumo runs one
 simulation per process, so each :class:`~pamerge.env.MergeEnv` lives in a worker process of its own
-(:class:`VectorEnv`, started with ``spawn``); this process sends each worker its joint action and
-receives the :class:`~pamerge.state.SlotState` that followed (without its raw simulator snapshot, which
-learning never reads). Per step this process runs **one** forward of the utility network for the alive
+(:class:`VectorEnv`, started with ``spawn``). Each worker shares a block of memory with this process
+(:func:`multiprocessing.sharedctypes.RawArray`, numpy views on both sides): this process writes the joint
+action there, the worker the arrays of the :class:`~pamerge.state.SlotState` that followed (information
+states, kinematics, neighbours, masks); the pipe carries only the control message and the step's scalars
+(reward and its terms, the end flags, the agents' names), not the arrays, and no raw simulator snapshot
+(learning never reads it). Per step this process runs **one** forward of the utility network for the alive
 agents of all K envs together (the utility network is per agent, so the rows of all envs concatenate),
 then the ε-greedy choice per env, under the safety shield when ``preset.safety.enabled``
 (:meth:`EpsilonGreedyActor.choose <pamerge.qmix.EpsilonGreedyActor.choose>`). The K simulations step
@@ -50,7 +53,6 @@ their pipe closes, and are stopped by :meth:`VectorEnv.close`.
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import time
 from collections.abc import Sequence
@@ -61,7 +63,7 @@ import numpy as np
 import torch
 
 from pamerge.analysis import EpisodeAttention, neighbour_masks
-from pamerge.config import RewardWeights, ScenarioConfig
+from pamerge.config import RewardWeights, ScenarioConfig, obs_dim_for
 from pamerge.decision import Decision
 from pamerge.interrupt import worker_init
 from pamerge.nn.agent import AgentQNetwork
@@ -84,19 +86,96 @@ def check_envs(envs: object) -> int:
     return int(envs)
 
 
+# -- the shared block: one per worker -------------------------------------------------------------
+def _fields(n: int, obs_dim: int) -> list[tuple[str, Any, tuple[int, ...]]]:
+    """The arrays of a worker's shared block: a SlotState's (``slots`` padded to N) and the actions."""
+    return [
+        ("frame", np.float64, (n, 4)),
+        ("front", np.int64, (n,)),
+        ("opposite", np.int64, (n,)),
+        ("slots", np.int64, (n,)),
+        ("actions", np.int64, (n,)),
+        ("obs", np.float32, (n, obs_dim)),
+        ("alive", np.bool_, (n,)),
+        ("arrived", np.bool_, (n,)),
+    ]
+
+
+def _block_bytes(n: int, obs_dim: int) -> int:
+    return sum(
+        -(-np.dtype(t).itemsize * int(np.prod(sh)) // 8) * 8 for _, t, sh in _fields(n, obs_dim)
+    )
+
+
+def _views(buffer: Any, n: int, obs_dim: int) -> dict[str, np.ndarray]:
+    """Numpy views of the block ``buffer`` (each field 8-byte aligned)."""
+    raw = np.frombuffer(buffer, dtype=np.uint8)
+    out, at = {}, 0
+    for name, dtype, shape in _fields(n, obs_dim):
+        size = np.dtype(dtype).itemsize * int(np.prod(shape))
+        out[name] = raw[at : at + size].view(dtype).reshape(shape)
+        at += -(-size // 8) * 8
+    return out
+
+
+_ARRAYS = ("frame", "front", "opposite", "alive", "obs", "arrived")
+"""The SlotState fields that travel through the shared block (``slots`` too, with its length)."""
+
+
+def _publish(state: SlotState, views: dict[str, np.ndarray]) -> tuple[Any, ...]:
+    """Write ``state``'s arrays into the block; the rest of it, as the message that goes with them."""
+    for name in _ARRAYS:
+        views[name][...] = getattr(state, name)
+    views["slots"][: len(state.slots)] = state.slots
+    return (
+        state.t,
+        state.reward,
+        tuple(state.terms.items()),
+        state.collisions,
+        state.terminated,
+        state.truncated,
+        state.agents,
+        len(state.slots),
+    )
+
+
+def _collect(msg: tuple[Any, ...], views: dict[str, np.ndarray]) -> SlotState:
+    """The SlotState of :func:`_publish`'s message and the block (copies: the block is reused)."""
+    t, reward, terms, collisions, terminated, truncated, agents, n_slots = msg
+    return SlotState(
+        t=t,
+        frame=views["frame"].copy(),
+        front=views["front"].copy(),
+        opposite=views["opposite"].copy(),
+        alive=views["alive"].copy(),
+        obs=views["obs"].copy(),
+        reward=reward,
+        terms=dict(terms),
+        collisions=collisions,
+        arrived=views["arrived"].copy(),
+        terminated=terminated,
+        truncated=truncated,
+        snapshot=None,  # type: ignore[arg-type]  # raw simulator arrays stay in the worker
+        agents=agents,
+        slots=views["slots"][:n_slots].copy(),
+    )
+
+
 # -- the worker process ----------------------------------------------------------------------------
-def _light(state: SlotState) -> SlotState:
-    """``state`` without its simulator snapshot (raw arrays no learning code reads): less to send."""
-    return dataclasses.replace(state, snapshot=None)
-
-
 def _worker_main(
-    conn: Any, index: int, scenario: ScenarioConfig, reward: RewardWeights, backend: str, seed: int
+    conn: Any,
+    index: int,
+    scenario: ScenarioConfig,
+    reward: RewardWeights,
+    backend: str,
+    seed: int,
+    buffer: Any,
 ) -> None:
-    """Serve ``("reset", episode, scenario_seed)``, ``("step", actions)`` and ``("stop",)``.
+    """Serve ``("reset", episode, scenario_seed)``, ``("step",)`` (the actions in the shared block) and
+    ``("stop",)``.
 
-    Each answers ``("state", SlotState, metrics or None)`` (the episode's metrics once it is over) or
-    ``("error", line)``; the first message sent is ``("ready",)`` or an error."""
+    Each answers ``("state", message, metrics or None)`` (:func:`_publish`; the episode's metrics once it
+    is over) or ``("error", line)``; the first message sent is ``("ready",)`` or an error."""
     worker_init()
     where = f"env {index}"
     env = None
@@ -104,6 +183,7 @@ def _worker_main(
         from pamerge.env import MergeEnv
 
         env = MergeEnv(scenario, reward, backend, seed=seed)
+        views = _views(buffer, scenario.n_vehicles, obs_dim_for(scenario.window))
         conn.send(("ready",))
         while True:
             msg = conn.recv()
@@ -115,9 +195,9 @@ def _worker_main(
                 env.reset(seed=ep_seed)
                 state = env.last_state
             else:
-                state = env.step_slots(msg[1])
+                state = env.step_slots(views["actions"].copy())
             metrics = env.episode_metrics() if state.done else None
-            conn.send(("state", _light(state), metrics))
+            conn.send(("state", _publish(state, views), metrics))
     except (EOFError, BrokenPipeError, KeyboardInterrupt, SystemExit):
         return  # the parent is gone or stopped this worker
     except BaseException as err:
@@ -151,12 +231,18 @@ class VectorEnv:
         ctx = mp.get_context("spawn")
         self._conns: list[Any] = []
         self._procs: list[Any] = []
+        self._views: list[dict[str, np.ndarray]] = []
+        n_slots, obs_dim = scenario.n_vehicles, obs_dim_for(scenario.window)
         try:
             for i in range(self.n):
                 conn, child = ctx.Pipe()
+                buffer = ctx.RawArray(
+                    "b", _block_bytes(n_slots, obs_dim)
+                )  # this env's shared block
+                self._views.append(_views(buffer, n_slots, obs_dim))
                 proc = ctx.Process(
                     target=_worker_main,
-                    args=(child, i, scenario, reward, backend, seed),
+                    args=(child, i, scenario, reward, backend, seed, buffer),
                     daemon=True,  # dies with this process
                     name=f"pamerge-env-{i}",
                 )
@@ -181,7 +267,14 @@ class VectorEnv:
 
     def send_step(self, i: int, actions: np.ndarray) -> None:
         """Step env ``i`` with ``(N,)`` actions (-1 for none)."""
-        self._send(i, ("step", actions))
+        block = self._views[i]["actions"]
+        if np.shape(actions) != block.shape:
+            raise ValueError(
+                f"actions of shape {np.shape(actions)} are invalid: env {i} needs {block.shape}, "
+                f"one per vehicle slot"
+            )
+        block[...] = actions
+        self._send(i, ("step",))
 
     def _send(self, i: int, msg: tuple[Any, ...]) -> None:
         try:
@@ -195,7 +288,7 @@ class VectorEnv:
     def receive(self, i: int) -> tuple[SlotState, dict[str, float] | None]:
         """Env ``i``'s state after its last request, and the episode's metrics once it is over."""
         msg = self._receive(i, "state")
-        return msg[1], msg[2]
+        return _collect(msg[1], self._views[i]), msg[2]
 
     def _receive(self, i: int, kind: str) -> tuple[Any, ...]:
         try:
@@ -268,9 +361,10 @@ def _bucket(m: int, cap: int) -> int:
 
 def batched_values(
     agent: AgentQNetwork, states: Sequence[SlotState]
-) -> list[tuple[np.ndarray, dict[str, np.ndarray] | None]]:
-    """The online values ``(N, A)`` (and attention ``(N, H, T, T)`` per encoder, or None) of each state,
-    from **one** forward of ``agent`` over the alive agents of all of them; absent slots get zeros."""
+) -> list[tuple[np.ndarray, dict[str, np.ndarray] | None, np.ndarray]]:
+    """Per state: the online values ``(N, A)`` (zeros for absent slots), the attention of its alive
+    agents only (``(M_i, H, T, T)`` per encoder, or None) and their slots ``(M_i,)``, from **one**
+    forward of ``agent`` over the alive agents of all the states."""
     n, o = states[0].obs.shape
     idx = [np.flatnonzero(s.alive) for s in states]
     m = sum(len(i) for i in idx)
@@ -285,13 +379,8 @@ def batched_values(
     for i in idx:
         q = np.zeros((n, q_rows.shape[1]), q_rows.dtype)
         q[i] = q_rows[start : start + len(i)]
-        a = None
-        if att is not None:
-            a = {}
-            for k, v in att.items():
-                a[k] = np.zeros((n, *v.shape[1:]), v.dtype)
-                a[k][i] = v[start : start + len(i)]
-        out.append((q, a))
+        a = None if att is None else {k: v[start : start + len(i)] for k, v in att.items()}
+        out.append((q, a, i))
         start += len(i)
     return out
 
@@ -347,13 +436,16 @@ def act_block(
             break
         values = batched_values(agent, [states[i] for i in live])
         decisions: dict[int, Decision] = {}
-        for i, (q, att) in zip(live, values):  # exploration draws env by env, in index order
-            decisions[i] = actors[i].choose(states[i], q, att)
+        for i, (q, att, rows) in zip(live, values):  # exploration draws env by env, in index order
+            decisions[i] = actors[i].choose(states[i], q, None)
             venv.send_step(i, decisions[i].actions)
+            # the alive agents' attention with the masks of those agents (they are all that act):
+            # what EpisodeAttention sums of the full (N, ...) arrays, in the same order
+            masks = neighbour_masks(states[i])
+            focus[i].add(att, {k: v[rows] for k, v in masks.items()})
         for i in live:
             nxt, metrics = venv.receive(i)
             step = Step(states[i], decisions[i], nxt)
-            focus[i].add(step.decision.attention, neighbour_masks(step.state))
             index[i] = local[i].add_step(episodes[i][0], step, index[i], **actors[i].masks(step))
             steps[i] += 1
             states[i] = nxt

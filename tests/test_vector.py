@@ -54,13 +54,14 @@ def test_batched_values_are_each_states_own_forward():
     finally:
         env.close()
     assert sum(s.alive.sum() for s in states) >= 4
-    for s, (q, att) in zip(states, batched_values(agent, states)):
+    for s, (q, att, rows) in zip(states, batched_values(agent, states)):
         own_q, own_att = agent.decide_with_attention(torch.from_numpy(s.obs))
         alive = s.alive
+        assert (rows == np.flatnonzero(alive)).all()
         np.testing.assert_allclose(q[alive], own_q.numpy()[alive], rtol=1e-5, atol=1e-6)
         assert (q[~alive] == 0).all()
         for k in ("front", "opposite"):
-            np.testing.assert_allclose(att[k][alive], own_att[k].numpy()[alive], atol=1e-6)
+            np.testing.assert_allclose(att[k], own_att[k].numpy()[alive], atol=1e-6)
 
 
 @pytest.mark.slow
@@ -106,7 +107,9 @@ def test_a_worker_error_is_one_line_naming_env_and_episode():
     with VectorEnv(sc, TINY.reward, "sumo", 0, 2) as venv:
         venv.send_reset(1, 7, 12345)
         state, _ = venv.receive(1)
-        venv.send_step(1, np.full(sc.n_vehicles + 3, 0))  # the wrong number of slots
+        with pytest.raises(ValueError, match="actions of shape"):
+            venv.send_step(1, np.full(sc.n_vehicles + 3, 0))  # the wrong number of slots
+        venv.send_step(1, np.full(sc.n_vehicles, 99))  # no such action: the env refuses it
         with pytest.raises(
             EnvWorkerError, match=r"^env 1, episode 7 \(scenario seed 12345\): "
         ) as e:
