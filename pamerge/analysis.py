@@ -63,6 +63,7 @@ __all__ = [
     "SITUATIONS",
     "AttentionMetrics",
     "EpisodeAttention",
+    "decision_entropies",
     "relative_entropy",
     "received_weight",
     "newest_weight",
@@ -211,6 +212,36 @@ def neighbour_masks(state: SlotState) -> dict[str, np.ndarray]:
     return {"front": acting & (state.front != NONE), "opposite": acting & (state.opposite != NONE)}
 
 
+def decision_entropies(
+    attention: Mapping[str, Any], masks: Mapping[str, Any]
+) -> dict[str, np.ndarray]:
+    """Per encoder, the relative entropy (mean over heads) ``(M,)`` of each decision in ``masks``:
+    ``attention[enc]`` ``(N, H, T, T)`` (numpy or torch) and ``masks[enc]`` ``(N,)`` bool, the agents that
+    had that neighbour. What :meth:`EpisodeAttention.add` sums; :class:`AttentionDiverged` for NaN or
+    infinite weights."""
+    out = {}
+    for enc in ENCODERS:
+        raw = attention[enc]
+        if hasattr(raw, "detach"):  # a torch tensor, as the network gives it
+            raw = raw.detach().cpu().numpy()
+        if not np.isfinite(raw).all():  # a softmax of finite numbers is finite: the weights went
+            raise AttentionDiverged(  # NaN or inf in the last update
+                f"the {enc} encoder's attention weights became NaN or infinite: the network's "
+                f"parameters diverged; stopped. Try a lower lr or a reward_scale < 1"
+            )
+        a = _as_weights(raw)  # (N, H, T, T)
+        mask = np.asarray(masks[enc], dtype=bool)
+        if mask.shape != a.shape[:-3]:
+            raise ValueError(
+                f"the {enc} mask has shape {mask.shape}; the attention weights {a.shape} need "
+                f"{a.shape[:-3]} (one entry per agent slot)"
+            )
+        out[enc] = (
+            relative_entropy(a[mask]).mean(-1) if mask.any() else np.zeros(0)
+        )  # (M, H) -> (M,)
+    return out
+
+
 class EpisodeAttention:
     """Accumulates one episode's attention into ``attention_entropy_front`` / ``_opposite``.
 
@@ -229,29 +260,16 @@ class EpisodeAttention:
         """Add one decision step: ``attention`` as a decision holds it (None, e.g. VQMIX: ignored)."""
         if attention is None:
             return
+        self.add_entropies(decision_entropies(attention, masks))
+
+    def add_entropies(self, entropies: Mapping[str, np.ndarray]) -> None:
+        """Add decisions given by their entropies (:func:`decision_entropies`, ``(M,)`` per encoder):
+        :meth:`add` for a caller that computes them for several episodes' decisions in one call."""
         for enc in ENCODERS:
-            raw = attention[enc]
-            if hasattr(raw, "detach"):  # a torch tensor, as the network gives it
-                raw = raw.detach().cpu().numpy()
-            if not np.isfinite(
-                raw
-            ).all():  # a softmax of finite numbers is finite: the weights went
-                raise AttentionDiverged(  # NaN or inf in the last update
-                    f"the {enc} encoder's attention weights became NaN or infinite: the network's "
-                    f"parameters diverged; stopped. Try a lower lr or a reward_scale < 1"
-                )
-            a = _as_weights(raw)  # (N, H, T, T)
-            mask = np.asarray(masks[enc], dtype=bool)
-            if mask.shape != a.shape[:-3]:
-                raise ValueError(
-                    f"the {enc} mask has shape {mask.shape}; the attention weights {a.shape} need "
-                    f"{a.shape[:-3]} (one entry per agent slot)"
-                )
-            if mask.any():
-                self._sum[enc] += float(
-                    relative_entropy(a[mask]).mean(-1).sum()
-                )  # (M, H) -> sum of M means
-                self._count[enc] += int(mask.sum())
+            e = entropies[enc]
+            if len(e):
+                self._sum[enc] += float(e.sum())  # sum of M means
+                self._count[enc] += len(e)
 
     def result(self) -> dict[str, float]:
         """``{"attention_entropy_front": e_f, "attention_entropy_opposite": e_o}`` (NaN where no decision had

@@ -23,6 +23,11 @@ fixed within an episode and lag one to two episodes behind, and replay sampling 
 random stream (``default_rng([seed, 1])``) while exploration keeps ``default_rng(seed)``. The number of
 updates, their batch size, learning rates and target refreshes are the sequential loop's. A run folder
 records the schedule in ``config.json`` (``"schedule": "parallel"``); ``--resume`` continues it exactly.
+
+With ``--envs K`` (K > 1) the unit of the pipeline is a block of K episodes acted together in K env
+processes (:mod:`pamerge.vector`, whose docstring gives the schedule): the learning process does the
+updates of block ``j``, episode by episode, while block ``j + 1`` is acted, and a checkpoint holds the
+acted block awaiting its updates (``pending_block``).
 """
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pamerge.analysis import EpisodeAttention, neighbour_masks
+from pamerge.analysis import ENCODERS, EpisodeAttention, decision_entropies, neighbour_masks
 from pamerge.config import RewardWeights, ScenarioConfig, obs_dim_for
 from pamerge.decision import Decision
 from pamerge.interrupt import worker_init
@@ -361,10 +361,10 @@ def _bucket(m: int, cap: int) -> int:
 
 def batched_values(
     agent: AgentQNetwork, states: Sequence[SlotState]
-) -> list[tuple[np.ndarray, dict[str, np.ndarray] | None, np.ndarray]]:
-    """Per state: the online values ``(N, A)`` (zeros for absent slots), the attention of its alive
-    agents only (``(M_i, H, T, T)`` per encoder, or None) and their slots ``(M_i,)``, from **one**
-    forward of ``agent`` over the alive agents of all the states."""
+) -> tuple[list[np.ndarray], dict[str, np.ndarray] | None, list[np.ndarray]]:
+    """**One** forward of ``agent`` over the alive agents of all ``states``: per state the online values
+    ``(N, A)`` (zeros for absent slots); the attention of the alive agents, state after state
+    (``(M, H, T, T)`` per encoder, or None without attention); per state its alive slots ``(M_i,)``."""
     n, o = states[0].obs.shape
     idx = [np.flatnonzero(s.alive) for s in states]
     m = sum(len(i) for i in idx)
@@ -373,16 +373,39 @@ def batched_values(
         rows[:m] = np.concatenate([s.obs[i] for s, i in zip(states, idx)])
     q_rows, att_rows = agent.decide_with_attention(torch.from_numpy(rows))
     q_rows = q_rows.numpy()  # (M', A)
-    att = None if att_rows is None else {k: v.numpy() for k, v in att_rows.items()}
-    out = []
+    att = None if att_rows is None else {k: v[:m].numpy() for k, v in att_rows.items()}
+    qs = []
     start = 0
     for i in idx:
         q = np.zeros((n, q_rows.shape[1]), q_rows.dtype)
         q[i] = q_rows[start : start + len(i)]
-        a = None if att is None else {k: v[start : start + len(i)] for k, v in att.items()}
-        out.append((q, a, i))
+        qs.append(q)
         start += len(i)
-    return out
+    return qs, att, idx
+
+
+def _add_attention(
+    focus: Sequence[EpisodeAttention],
+    states: Sequence[SlotState],
+    att: dict[str, np.ndarray] | None,
+    idx: Sequence[np.ndarray],
+) -> None:
+    """Each episode's decisions of one step into its :class:`~pamerge.analysis.EpisodeAttention`, the
+    entropies computed for all the envs at once: the rows of the alive agents (all the agents that act)
+    with their masks, in slot order, are what :meth:`EpisodeAttention.add` reads of the full arrays."""
+    if att is None:
+        return
+    masks = [neighbour_masks(s) for s in states]
+    joint = {enc: np.concatenate([m[enc][i] for m, i in zip(masks, idx)]) for enc in ENCODERS}
+    entropies = decision_entropies(att, joint)  # (M_enc,) per encoder, env after env
+    start = dict.fromkeys(ENCODERS, 0)
+    for f, m, i in zip(focus, masks, idx):
+        own = {}
+        for enc in ENCODERS:
+            c = int(m[enc][i].sum())
+            own[enc] = entropies[enc][start[enc] : start[enc] + c]
+            start[enc] += c
+        f.add_entropies(own)
 
 
 def act_block(
@@ -434,15 +457,13 @@ def act_block(
         live = [i for i in range(k) if done[i] is None]
         if not live:
             break
-        values = batched_values(agent, [states[i] for i in live])
+        now = [states[i] for i in live]
+        qs, att, idx = batched_values(agent, now)
         decisions: dict[int, Decision] = {}
-        for i, (q, att, rows) in zip(live, values):  # exploration draws env by env, in index order
+        for i, q in zip(live, qs):  # exploration draws env by env, in index order
             decisions[i] = actors[i].choose(states[i], q, None)
             venv.send_step(i, decisions[i].actions)
-            # the alive agents' attention with the masks of those agents (they are all that act):
-            # what EpisodeAttention sums of the full (N, ...) arrays, in the same order
-            masks = neighbour_masks(states[i])
-            focus[i].add(att, {k: v[rows] for k, v in masks.items()})
+        _add_attention([focus[i] for i in live], now, att, idx)  # while the envs step
         for i in live:
             nxt, metrics = venv.receive(i)
             step = Step(states[i], decisions[i], nxt)

@@ -9,13 +9,20 @@ import numpy as np
 import pytest
 import torch
 
+from pamerge.analysis import EpisodeAttention, neighbour_masks
 from pamerge.checkpoint import CheckpointError, load_checkpoint
 from pamerge.cli import main
 from pamerge.config import PRESETS, Preset, ScenarioConfig
 from pamerge.env import MergeEnv
 from pamerge.nn.agent import AgentQNetwork
 from pamerge.train import train
-from pamerge.vector import EnvWorkerError, VectorEnv, batched_values, check_envs
+from pamerge.vector import (
+    EnvWorkerError,
+    VectorEnv,
+    _add_attention,
+    batched_values,
+    check_envs,
+)
 
 TINY = PRESETS["tiny"]
 FAST = Preset(
@@ -54,14 +61,28 @@ def test_batched_values_are_each_states_own_forward():
     finally:
         env.close()
     assert sum(s.alive.sum() for s in states) >= 4
-    for s, (q, att, rows) in zip(states, batched_values(agent, states)):
+    qs, att, idx = batched_values(agent, states)
+    start = 0
+    for s, q, rows in zip(states, qs, idx):
         own_q, own_att = agent.decide_with_attention(torch.from_numpy(s.obs))
         alive = s.alive
         assert (rows == np.flatnonzero(alive)).all()
         np.testing.assert_allclose(q[alive], own_q.numpy()[alive], rtol=1e-5, atol=1e-6)
         assert (q[~alive] == 0).all()
         for k in ("front", "opposite"):
-            np.testing.assert_allclose(att[k], own_att[k].numpy()[alive], atol=1e-6)
+            mine = att[k][start : start + len(rows)]
+            np.testing.assert_allclose(mine, own_att[k].numpy()[alive], atol=1e-6)
+        start += len(rows)
+    assert start == len(att["front"])
+    # the episodes' attention entropies, computed for all envs at once, are each env's own
+    joint = [EpisodeAttention() for _ in states]
+    _add_attention(joint, states, att, idx)
+    for s, f in zip(states, joint):
+        own = EpisodeAttention()
+        own.add(agent.decide_with_attention(torch.from_numpy(s.obs))[1], neighbour_masks(s))
+        np.testing.assert_allclose(
+            list(f.result().values()), list(own.result().values()), rtol=1e-6
+        )
 
 
 @pytest.mark.slow
