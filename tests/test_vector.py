@@ -150,3 +150,12 @@ def test_envs_is_checked(capsys):
     assert main(["train", "--preset", "tiny", "--out", "x", "--envs", "0"]) != 0
     err = capsys.readouterr().err
     assert "envs = 0 is invalid" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_shielded_envs_run_records_the_shield(tmp_path):
+    shielded = replace(FAST, safety=replace(FAST.safety, enabled=True))
+    run = train(shielded, "pa-qmix", 2, tmp_path / "run", episodes=2, progress=False, envs=2)
+    rows = _rows(run)
+    assert len(rows) == 2 and all("shield_intervention_rate" in r for r in rows)
+    assert all(0.0 <= float(r["shield_intervention_rate"]) <= 1.0 for r in rows)
