@@ -121,7 +121,7 @@ def train(
     out = _check_out(out)
     _check_replay_fits(preset)
     if parallel or envs > 1:
-        _check_parallel(preset, "--parallel" if parallel else "--envs")
+        _check_parallel(preset, "parallel (--parallel)" if parallel else "envs > 1 (--envs)")
     if not resume or out.is_dir():  # before any simulation: a bad --out fails now, not later
         check_writable_dir(out)
     # One training per run folder at a time, for the whole run (two would mix their files).
@@ -184,7 +184,7 @@ def _check_replay_fits(preset: Preset) -> None:
         )
 
 
-def _check_parallel(preset: Preset, option: str = "--parallel") -> None:
+def _check_parallel(preset: Preset, option: str = "parallel (--parallel)") -> None:
     """The two-process and the block schedules hand the replay one whole episode at a time: it must hold
     one (the sequential loop's ring takes any ``buffer_size``, overwriting within an episode)."""
     sc, tc = preset.scenario, preset.train
