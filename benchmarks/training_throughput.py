@@ -243,23 +243,35 @@ def act_envs(
 
 def time_envs(
     preset: Preset, learner: QMixLearner, eps: float, steps: int, ks: Sequence[int], rounds: int
-) -> dict[int, EnvsActing]:
-    """:func:`act_envs` for each K in ``ks``, ``steps`` env steps each, in ``rounds`` alternating rounds."""
+) -> tuple[Acting, dict[int, EnvsActing]]:
+    """Today's in-process acting (:func:`act`, K = 1) and :func:`act_envs` for each K in ``ks``,
+    ``steps`` env steps each, in ``rounds`` alternating rounds (K = 1 first in each)."""
     sc = preset.scenario
     venvs = {}
     out = {k: EnvsActing(k, 0, 0.0, 0.0, 0.0, [], 0.0) for k in ks}
+    ones: list[Acting] = []
     try:
         for k in ks:
             venvs[k] = VectorEnv(sc, preset.reward, "sumo", 0, k)
             _warm_up(venvs[k], learner, sc.n_vehicles)
         nxt = dict.fromkeys(ks, 0)
         for _ in range(rounds):
+            ones.append(act(preset, learner, eps, steps // rounds))
             for k in ks:
                 nxt[k] = act_envs(preset, learner, eps, steps // rounds, venvs[k], nxt[k], out[k])
     finally:
         for v in venvs.values():
             v.close()
-    return out
+    one = Acting(
+        sum(a.steps for a in ones),
+        sum(a.seconds for a in ones),
+        sum(a.inference_s for a in ones),
+        sum(a.write_s for a in ones),
+        [n for a in ones for n in a.ep_lengths],
+        [n for a in ones for n in a.present],
+        ones[-1].replay,
+    )
+    return one, out
 
 
 def _warm_up(venv: VectorEnv, learner: QMixLearner, n: int) -> None:
@@ -554,8 +566,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows += projection_rows(name, preset, proj)
         if a.envs:
             learner = _actor_learner(preset, a.algo, a.policy)
-            envs = time_envs(preset, learner, eps, a.steps, a.envs, a.rounds)
-            env_rows += _report_envs(name, preset, acting, envs, proj["current"])
+            one, envs = time_envs(preset, learner, eps, a.steps, a.envs, a.rounds)
+            cur = proj["current"]
+            cur_one = project(preset, one, cur.update_s, cur.sample_s, cur.compile_s)
+            env_rows += _report_envs(name, preset, one, envs, cur_one)
         print()
     print(
         f"side by side: previous update (reference loss, multi-tensor AdamW) and current, one run, "
@@ -576,7 +590,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if env_rows:
         print(
             f"\nbatched acting (--envs K), the current update, {a.algo}; K = 1 is today's in-process "
-            "loop (sequential / --parallel above)"
+            "loop, timed again in the same alternating rounds as the K > 1 (its projections: "
+            "sequential / --parallel)"
         )
         env_columns = [
             ("preset", "<7"),
