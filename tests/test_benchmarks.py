@@ -48,6 +48,16 @@ def test_training_benchmark_times_a_trained_policy_and_splits_the_time(capsys):
     assert "\nsmall   sequential" in side_by_side and "\nsmall   --parallel" in side_by_side
 
 
+@pytest.mark.slow
+def test_training_benchmark_projects_batched_acting(capsys):
+    argv = ["bench", "training", "--preset", "tiny", "--steps", "60", "--updates", "2"]
+    assert main([*argv, "--rounds", "1", "--envs", "2"]) == 0
+    out = capsys.readouterr().out
+    table = out[out.index("batched acting (--envs K)") :]
+    assert "\ntiny      1 " in table and "\ntiny      2 " in table
+    assert "--parallel --envs K (min)" in table and "idle env slots" in table
+
+
 def test_training_benchmark_refuses_a_policy_of_another_algorithm(capsys):
     policy = run_dirs("pa-qmix")[0] / "best.pt"
     with pytest.raises(SystemExit, match="is a pa-qmix policy; this benchmark times --algo vqmix"):
