@@ -386,7 +386,7 @@ def _train_blocks(
                 m = a.metrics
                 wall = time.perf_counter() - t_start
                 row = episode_row(a.episode, a.seed, m, a.attention, a.epsilon, wall)
-                rows.append(with_updates(row | a.shield, losses))
+                rows.append(with_updates(row | a.shield, losses, learner.take_stats()))
                 bar.update(1)
                 bar.set_postfix(
                     reward=f"{m['reward']:.0f}", collisions=m["collisions"], eps=f"{a.epsilon:.2f}"
