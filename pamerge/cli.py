@@ -195,6 +195,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="sweep folder: <algo>/seed<k>/ runs, evaluation, summary",
     )
     w.add_argument(
+        "--parallel",
+        action="store_true",
+        help="train each run with train --parallel (2 CPUs per run)",
+    )
+    w.add_argument(
+        "--envs",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train each run with train --envs K (K envs in lockstep; 2 CPUs per run when K > 1)",
+    )
+    w.add_argument(
         "--address", default=None, help="an existing Ray cluster (default: start a local Ray)"
     )
     w.add_argument(
@@ -414,6 +426,8 @@ def _sweep(a: argparse.Namespace) -> None:
         eval_episodes=a.eval_episodes,
         baselines=[b for b in a.baselines.split(",") if b],
         checkpoint=a.checkpoint_kind,
+        parallel=a.parallel,
+        envs=a.envs,
     )
     if result["summary"] is not None:
         print(summary_markdown(result["summary"]))

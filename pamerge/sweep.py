@@ -1,6 +1,7 @@
 """Seed sweeps on Ray: ``pamerge sweep --algo pa-qmix,vqmix --seeds 0-9 --preset small --out DIR``.
 
-Each (algorithm, training seed) is one Ray task (``num_cpus=1``) that calls :func:`pamerge.train.train`
+Each (algorithm, training seed) is one Ray task (``num_cpus=1``; 2 for a run with ``parallel`` or
+``envs`` > 1, ``pamerge sweep --parallel --envs 4``) that calls :func:`pamerge.train.train`
 into ``DIR/<algo>/seed<k>/``, on a local Ray started here (``ray.init(num_cpus=...)``) or on an existing
 cluster (``address``; every node needs pamerge installed and ``DIR`` on a shared file system). A task
 runs in a fresh worker process (``max_calls=1``): libsumo holds one simulation per process, and a fresh
@@ -34,7 +35,7 @@ from pamerge.algorithms import ALGOS
 from pamerge.checkpoint import check_writable_dir, load_checkpoint
 from pamerge.config import Preset
 from pamerge.interrupt import keep_handlers, signals_held
-from pamerge.run_folder import CHECKPOINT, POLICY, RunConfig, read_config
+from pamerge.run_folder import CHECKPOINT, PARALLEL, POLICY, SEQUENTIAL, RunConfig, read_config
 from pamerge.seeds import check_seed
 
 __all__ = [
@@ -111,9 +112,12 @@ def parse_names(text: str | Sequence[str], allowed: Sequence[str], what: str) ->
     return names
 
 
-def run_config(preset: Preset, algo: str, seed: int, backend: str) -> RunConfig:
-    """The run configuration that :func:`pamerge.train.train` records for this run (``config.json``)."""
-    return RunConfig(preset, algo, seed, backend)
+def run_config(
+    preset: Preset, algo: str, seed: int, backend: str, parallel: bool = False, envs: int = 1
+) -> RunConfig:
+    """The run configuration that :func:`pamerge.train.train` records for this run (``config.json``):
+    its schedule included (``parallel``: two processes; ``envs``: K envs in lockstep)."""
+    return RunConfig(preset, algo, seed, backend, PARALLEL if parallel else SEQUENTIAL, envs)
 
 
 def run_state(run: RunSpec, config: RunConfig, episodes: int) -> str:
@@ -140,7 +144,7 @@ def run_state(run: RunSpec, config: RunConfig, episodes: int) -> str:
         )
         raise ValueError(
             f"{run.folder} was trained with another configuration ({shown}); use the same "
-            f"--preset/--backend as before, or another --out"
+            f"--preset/--backend/--parallel/--envs as before, or another --out"
         )
     policy = run.folder / POLICY
     if policy.exists():
@@ -205,7 +209,14 @@ def _check_address(address: str, timeout: float = ADDRESS_TIMEOUT) -> None:
 
 
 def _train_task(
-    preset_dict: dict, algo: str, seed: int, folder: str, backend: str, episodes: int
+    preset_dict: dict,
+    algo: str,
+    seed: int,
+    folder: str,
+    backend: str,
+    episodes: int,
+    parallel: bool = False,
+    envs: int = 1,
 ) -> dict[str, Any]:
     """Train one run in this (fresh) worker process; returns timing and the thread settings it ran with.
 
@@ -227,6 +238,8 @@ def _train_task(
         resume=resume,
         episodes=episodes,
         progress=False,
+        parallel=parallel,
+        envs=envs,
     )
     env = {
         k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "ATEN_CPU_CAPABILITY")
@@ -302,6 +315,8 @@ def sweep(
     eval_episodes: int = 100,
     baselines: Sequence[str] = ("idm", "random"),
     checkpoint: str = "final",
+    parallel: bool = False,
+    envs: int = 1,
     progress: bool = True,
     report: Callable[[str], None] = print,
 ) -> dict[str, Any]:
@@ -317,6 +332,9 @@ def sweep(
             the evaluation and summary.
         baselines: policies without training added to the evaluation (``idm``, ``random``, ...).
         checkpoint: ``final`` (``policy.pt``, default) or ``best`` (``best.pt``, best validation check).
+        parallel, envs: each run's schedule, as ``pamerge train --parallel --envs K``
+            (:mod:`pamerge.parallel`, :mod:`pamerge.vector`); a run on either asks Ray for 2 CPUs (at
+            most the cluster's), so a 2-core machine trains one such run at a time.
         progress: print a line per finished task (``report``).
 
     Returns ``{"runs": {name: status}, "train": {name: task info}, "evaluation": result or None,
@@ -339,6 +357,9 @@ def sweep(
             f"--checkpoint-kind = {checkpoint!r} is invalid: choose from {list(CHECKPOINT_KINDS)}"
         )
     check_episodes(eval_episodes, "--eval-episodes", minimum=0)  # before any training, not after
+    from pamerge.vector import check_envs
+
+    envs = check_envs(envs)
     total = episodes if episodes is not None else preset.train.episodes
     if total < 1:
         raise ValueError(f"--episodes = {total} is invalid: must be >= 1")
@@ -347,7 +368,8 @@ def sweep(
     )  # absolute: workers may run in another folder
     runs = [RunSpec(a, s, out / a / f"seed{s}") for a in algos for s in seeds]
     states = {
-        r.name: run_state(r, run_config(preset, r.algo, r.seed, backend), total) for r in runs
+        r.name: run_state(r, run_config(preset, r.algo, r.seed, backend, parallel, envs), total)
+        for r in runs
     }  # fail early
 
     ray = import_ray()
@@ -377,10 +399,16 @@ def sweep(
                     f"[sweep] Ray {'at ' + address if address else 'started locally'} in "
                     f"{time.perf_counter() - t0:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} CPUs"
                 )
-        train_remote = ray.remote(num_cpus=1, max_calls=1)(_train_task)
+        # A two-process or K-env run keeps two cores busy: ask for two (never more than Ray has).
+        cpus = (
+            min(2, max(1, int(ray.cluster_resources().get("CPU", 1))))
+            if parallel or envs > 1
+            else 1
+        )
+        train_remote = ray.remote(num_cpus=cpus, max_calls=1)(_train_task)
         todo = {
             train_remote.remote(
-                preset.to_dict(), r.algo, r.seed, str(r.folder), backend, total
+                preset.to_dict(), r.algo, r.seed, str(r.folder), backend, total, parallel, envs
             ): r.name
             for r in runs
             if states[r.name] != "done"

@@ -299,3 +299,19 @@ def test_missing_ray_says_how_to_install(monkeypatch, tmp_path, capsys):
     assert (
         "needs Ray, which is not installed: pip install 'pamerge[sweep]'" in capsys.readouterr().err
     )
+
+
+@pytest.mark.slow
+def test_a_sweep_trains_on_the_parallel_batched_schedule_as_train_does(local_ray, tmp_path):
+    out = tmp_path / "sweep"
+    result = sweep(TINY, ["vqmix"], [0], out, eval_episodes=0, parallel=True, envs=2, report=print)
+    assert result["runs"] == {"vqmix/seed0": "new"}
+    config = json.loads((out / "vqmix" / "seed0" / "config.json").read_text())
+    assert config["schedule"] == "parallel" and config["envs"] == 2
+    plain = train(TINY, "vqmix", 0, tmp_path / "plain", progress=False, parallel=True, envs=2)
+    assert _rows(out / "vqmix" / "seed0") == _rows(plain)
+    # The same folder on another schedule is refused before anything runs, naming the options.
+    with pytest.raises(ValueError, match=r"another configuration .*--parallel/--envs"):
+        sweep(TINY, ["vqmix"], [0], out, eval_episodes=0)
+    with pytest.raises(ValueError, match=r"envs = 0 is invalid"):
+        sweep(TINY, ["vqmix"], [0], out, eval_episodes=0, envs=0)
