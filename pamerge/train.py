@@ -195,6 +195,49 @@ def _check_parallel(preset: Preset, option: str = "parallel (--parallel)") -> No
         )
 
 
+def _diverged(loss: float, where: str, out: Path) -> TrainingDiverged:
+    """The error for a non-finite loss ``where`` (e.g. "at episode 3, step 812"), naming the checkpoint kept."""
+    ckpt = out / CHECKPOINT
+    kept = ckpt if ckpt.exists() else "(none written yet)"
+    return TrainingDiverged(
+        f"the loss became {loss} {where}; stopped. The last good checkpoint is kept in {kept}; try a "
+        f"lower lr or a reward_scale < 1"
+    )
+
+
+def _checkpoint(
+    out: Path,
+    run: RunConfig,
+    next_episode: int,
+    total: int,
+    total_steps: int,
+    learner: QMixLearner,
+    replay: ReplayBuffer,
+    validator: Validator,
+    rng: np.random.Generator,
+    rows: list[dict],
+    **extra: object,
+) -> None:
+    """An in-process loop's checkpoint before ``next_episode``: the replay file, then metrics.csv and
+    checkpoint.pt (:func:`~pamerge.run_folder.write_checkpoint`); ``extra``: more payload fields."""
+    name = replay_name(next_episode)
+    save_replay(out / name, replay)
+    payload = checkpoint_payload(
+        run,
+        episode=next_episode,
+        episodes=total,
+        total_steps=total_steps,
+        agent=learner.agent,
+        mixer=learner.mixer,
+        learner=learner.state_dict(),
+        replay_file=name,
+        best=validator.best,
+        rng=rng,
+        **extra,
+    )
+    write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
+
+
 def _train_sequential(
     run: RunConfig, out: Path, total: int, *, resumed: Resumed | None, progress: bool
 ) -> None:
@@ -222,21 +265,9 @@ def _train_sequential(
     t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
 
     def checkpoint(next_episode: int) -> None:
-        name = replay_name(next_episode)
-        save_replay(out / name, replay)
-        payload = checkpoint_payload(
-            run,
-            episode=next_episode,
-            episodes=total,
-            total_steps=total_steps,
-            agent=learner.agent,
-            mixer=learner.mixer,
-            learner=learner.state_dict(),
-            replay_file=name,
-            best=validator.best,
-            rng=rng,
+        _checkpoint(
+            out, run, next_episode, total, total_steps, learner, replay, validator, rng, rows
         )
-        write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 
     # One torch thread: the networks are small (a second thread does not pay on 2 cores), and a fixed
     # thread count makes a seed give the same numbers on every machine (reductions depend on it).
@@ -268,13 +299,7 @@ def _train_sequential(
                 if update_due(total_steps, replay.n_transitions, tc):
                     loss = learner.update(replay.sample(tc.batch_size, rng), tc.reward_scale)
                     if not np.isfinite(loss):
-                        ckpt = out / CHECKPOINT
-                        kept = ckpt if ckpt.exists() else "(none written yet)"
-                        raise TrainingDiverged(
-                            f"the loss became {loss} at episode {ep}, step {total_steps}; stopped. "
-                            f"The last good checkpoint is kept in {kept}; try a lower lr or a "
-                            f"reward_scale < 1"
-                        )
+                        raise _diverged(loss, f"at episode {ep}, step {total_steps}", out)
                     losses.append(loss)
             # -- end of episode: targets, log, validation, checkpoint -------------------------------
             if target_update_due(ep, tc):
@@ -329,22 +354,19 @@ def _train_blocks(
     t_start = time.perf_counter() - (resumed.elapsed if resumed is not None else 0.0)
 
     def checkpoint(next_episode: int) -> None:
-        name = replay_name(next_episode)
-        save_replay(out / name, replay)
-        payload = checkpoint_payload(
+        _checkpoint(
+            out,
             run,
-            episode=next_episode,
-            episodes=total,
-            total_steps=total_steps,
-            agent=learner.agent,
-            mixer=learner.mixer,
-            learner=learner.state_dict(),
-            replay_file=name,
-            best=validator.best,
-            rng=rng,
+            next_episode,
+            total,
+            total_steps,
+            learner,
+            replay,
+            validator,
+            rng,
+            rows,
             sampling_rng=json.dumps(sampling.bit_generator.state),
         )
-        write_checkpoint(out, payload, rows)  # metrics.csv, then checkpoint.pt
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the sequential loop: one torch thread
@@ -373,13 +395,8 @@ def _train_blocks(
                             replay.sample(tc.batch_size, sampling), tc.reward_scale
                         )
                         if not np.isfinite(loss):
-                            ckpt = out / CHECKPOINT
-                            kept = ckpt if ckpt.exists() else "(none written yet)"
-                            raise TrainingDiverged(
-                                f"the loss became {loss} in the updates of episode {a.episode}; "
-                                f"stopped. The last good checkpoint is kept in {kept}; try a lower "
-                                f"lr or a reward_scale < 1"
-                            )
+                            where = f"in the updates of episode {a.episode}"
+                            raise _diverged(loss, where, out)
                         losses.append(loss)
                 if target_update_due(a.episode, tc):
                     learner.update_target()
