@@ -49,8 +49,10 @@ import json
 import multiprocessing as mp
 import os
 import pickle
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
+from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
 
@@ -326,27 +328,82 @@ def _run_chunk(
     return out
 
 
-def _map_in_workers(jobs: list[tuple]) -> list[dict[str, list[dict]]]:
-    """:func:`_run_chunk` of each job, each in its own spawned worker process.
-
-    On any exception or signal here (Ctrl-C, SIGTERM through :func:`pamerge.interrupt.terminate_raises`,
-    which :func:`run_policies` holds)
-    the workers are terminated at once rather than waited for: they ignore SIGINT and exit through their
-    ``finally`` blocks on the SIGTERM ``terminate`` sends (:func:`pamerge.interrupt.worker_init`), so
-    their SUMO folders go too, and a second Ctrl-C cannot interrupt the stopping
-    (:func:`pamerge.interrupt.signals_held`).
-    """
-    pool = mp.get_context("spawn").Pool(len(jobs), initializer=worker_init)
+def _chunk_in_worker(conn: Any, job: tuple) -> None:
+    """A worker process of :func:`_map_in_workers`: :func:`_run_chunk` of ``job``, its result (or the
+    exception it raised) sent back through ``conn``."""
+    worker_init()
     try:
-        parts = pool.map(_run_chunk, jobs)
+        message: tuple = ("ok", _run_chunk(job))
+    except Exception as exc:  # a SIGTERM (Terminated, a SystemExit) ends the worker quietly instead
+        message = ("error", exc)
+    try:
+        conn.send(message)
+    except Exception as exc:  # an exception that does not pickle: its text goes instead
+        conn.send(("error", RuntimeError(f"{type(message[1]).__name__}: {message[1]} ({exc})")))
+    conn.close()
+
+
+def _stop_workers(procs: list, grace_s: float = 10.0) -> None:
+    """SIGTERM each live worker (it closes its env and exits, :func:`pamerge.interrupt.worker_init`),
+    wait up to ``grace_s`` for all of them, then SIGKILL any that is left."""
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        proc.join(max(0.0, deadline - time.monotonic()))
+    for proc in procs:
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+
+
+def _map_in_workers(jobs: list[tuple]) -> list[dict[str, list[dict]]]:
+    """:func:`_run_chunk` of each job, each in its own spawned worker process, results in job order.
+
+    A worker's exception is raised here; a worker that dies without a result is a ``RuntimeError``
+    naming its exit code. On any exception or signal here (Ctrl-C, SIGTERM through
+    :func:`pamerge.interrupt.terminate_raises`, which :func:`run_policies` holds) the workers are
+    stopped at once rather than waited for (:func:`_stop_workers`: they exit through their ``finally``
+    blocks, so their SUMO folders go too), and a second Ctrl-C cannot interrupt the stopping
+    (:func:`pamerge.interrupt.signals_held`). The processes are managed by hand, not by a
+    ``multiprocessing.Pool``, whose ``terminate`` can hang when a signal arrives mid-map.
+    """
+    ctx = mp.get_context("spawn")
+    procs: list = []
+    try:
+        pending = {}
+        for k, job in enumerate(jobs):
+            receive, send = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_chunk_in_worker, args=(send, job), daemon=True)
+            procs.append(proc)
+            proc.start()
+            send.close()  # the worker holds the only writing end: its death reads as EOF here
+            pending[receive] = k
+        parts: list = [None] * len(jobs)
+        while pending:
+            for conn in wait(list(pending)):
+                k = pending.pop(conn)
+                try:
+                    status, value = conn.recv()
+                except EOFError:
+                    procs[k].join(5.0)
+                    raise RuntimeError(
+                        f"evaluation worker {k} stopped without a result "
+                        f"(exit code {procs[k].exitcode})"
+                    ) from None
+                finally:
+                    conn.close()
+                if status == "error":
+                    raise value
+                parts[k] = value
+        for proc in procs:
+            proc.join()
+        return parts
     except BaseException:
         with signals_held():
-            pool.terminate()
-            pool.join()
+            _stop_workers(procs)
         raise
-    pool.close()  # close + join (not terminate) once every job is done: no leaked semaphores
-    pool.join()
-    return parts
 
 
 def run_policies(

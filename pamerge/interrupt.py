@@ -10,7 +10,7 @@ stay behind. The pieces, used by the CLI, evaluation's worker pool and the sweep
   swallow it, and uncaught it exits with 143 and no traceback). The CLI holds it around every command.
 * :func:`worker_init` -- the initializer of worker processes: they ignore SIGINT (a Ctrl-C in a
   terminal reaches the whole process group; the parent decides, and stops its workers) and exit
-  through :class:`Terminated` on SIGTERM, which is what ``multiprocessing.Pool.terminate`` sends.
+  through :class:`Terminated` on SIGTERM, which is what a parent stopping its workers sends.
 * :func:`signals_held` -- a block that must finish (stopping the workers) holds SIGINT and SIGTERM
   back and delivers the first one after it, so a second Ctrl-C cannot leave workers behind.
 """
@@ -96,7 +96,7 @@ def sigterm_seen() -> bool:
 
 
 def worker_init() -> None:
-    """Initializer of a worker process (``Pool(initializer=worker_init)``): SIGINT ignored (its parent
+    """First call of a worker process (or ``Pool(initializer=worker_init)``): SIGINT ignored (its parent
     stops it), SIGTERM raises :class:`Terminated`, so the worker's ``finally`` blocks close its env and
     it exits with 143, quietly (``multiprocessing`` prints no traceback for a ``SystemExit``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)

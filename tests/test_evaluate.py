@@ -153,6 +153,19 @@ def test_evaluate_in_two_worker_processes_gives_the_same_numbers(policy_file):
     assert set(one["episodes"]) == {"pa-qmix", "idm", "idm-blind", "random"}
 
 
+def test_a_worker_error_reaches_the_caller_and_no_worker_is_left():
+    """A worker's exception is raised in the parent; the other worker is stopped, not waited for."""
+    import multiprocessing as mp
+
+    from pamerge.evaluate import _map_in_workers
+
+    good = ([PolicySpec("idm")], QUICK.to_dict(), "sumo", [EVAL_SEED_BASE] * 50, False, None)
+    bad = ([PolicySpec("idm")], QUICK.to_dict(), "nope", [EVAL_SEED_BASE], False, None)
+    with pytest.raises(ValueError, match="backend = 'nope' is invalid"):
+        _map_in_workers([good, bad])
+    assert mp.active_children() == []
+
+
 def test_a_random_episode_depends_on_its_scenario_alone():
     """The random baseline draws each episode's actions from (its seed, the scenario seed): a scenario
     gives the same row whichever episodes ran before it in the process (a worker's share of them)."""
