@@ -76,3 +76,29 @@ def test_transfer_table_has_shielded_rows_on_the_same_scenarios() -> None:
     assert len(rows) == block["episodes_sumo"]["pa-qmix"]
     # the file's other blocks are still there
     assert {"transfer", "sumo", "highway", "highway-native"} <= set(load_cross_simulator())
+
+
+PAPER_SHIELDED = PRETRAINED_DIR / "paper" / "shielded"
+
+
+def test_paper_shielded_evaluations_share_their_scenarios_and_have_no_collision() -> None:
+    """At the paper preset: the runs trained with the shield, the shipped fast runs under the shield and
+    the same policies and the baselines without it, all on the same held-out scenarios."""
+    files = {
+        n: json.loads((PAPER_SHIELDED / f"{n}.json").read_text())
+        for n in ("evaluation", "shipped_under_shield", "without_shield")
+    }
+    assert len({json.dumps(r["config"]["seeds"]) for r in files.values()}) == 1
+    for name, result in files.items():
+        assert result["config"]["preset"]["name"] == "paper", name
+        shielded = name != "without_shield"
+        assert result["config"]["preset"]["safety"]["enabled"] == shielded, name
+        for label, rows in result["episodes"].items():
+            assert len(rows) % 100 == 0, (name, label)
+            if shielded:
+                assert sum(r["collisions"] for r in rows) == 0, (name, label)
+    assert {"idm", "idm-fast", "idm-blind", "pa-qmix", "vqmix"} <= set(
+        files["without_shield"]["episodes"]
+    )
+    for run in sorted(PAPER_SHIELDED.glob("*/seed*")):
+        assert json.loads((run / "config.json").read_text())["preset"]["safety"]["enabled"], run
