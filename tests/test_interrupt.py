@@ -45,6 +45,14 @@ def _marked(value: str) -> list[int]:
     return found
 
 
+def _as_a_job() -> None:
+    """In the command's process before it starts: SIGINT and SIGTERM at their defaults, as a shell with
+    job control starts a job, even when the tests themselves run where SIGINT is ignored (a background
+    job of a non-interactive shell, ``nohup make test &``: Python then keeps it ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 class Command:
     """``python -m pamerge.cli ARGV`` (or ``python -c script ARGV``) in its own session, as a shell
     runs a job, with its own TMPDIR."""
@@ -62,6 +70,7 @@ class Command:
                 stdout=subprocess.DEVNULL,
                 stderr=err,
                 start_new_session=True,
+                preexec_fn=_as_a_job,
             )
 
     def sumo_folders(self) -> list[Path]:
@@ -271,7 +280,15 @@ def test_terminate_raises_turns_sigterm_into_an_exit_with_143() -> None:
     assert signal.getsignal(signal.SIGTERM) is before
 
 
-def test_signals_held_delivers_a_signal_after_the_block() -> None:
+@pytest.fixture
+def ctrl_c_raises():
+    """Python's own SIGINT handler for the test, also where the tests run with SIGINT ignored."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_signals_held_delivers_a_signal_after_the_block(ctrl_c_raises) -> None:
     steps = []
     with pytest.raises(KeyboardInterrupt):
         with signals_held():
