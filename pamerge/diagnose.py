@@ -199,7 +199,14 @@ def diagnosis_figure(
         ax.set_yscale("log")
     ax = axes[0, 1]
     if _plot_columns(ax, x, metrics, ["q_tot", "q_target"], ["#1f77b4", "#ff7f0e"], window):
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left")
+        q_max = metrics.get("q_tot_max")
+        if q_max is not None and np.isfinite(q_max).any() and np.nanmin(q_max) > 0:
+            twin = ax.twinx()  # the batch's largest |Q_tot|: where a value running away shows first
+            has = np.isfinite(q_max)
+            twin.plot(x[has], smooth(q_max[has], window), color="0.4", lw=1.0, ls="--")
+            twin.set_yscale("log")
+            twin.set_ylabel("largest |Q_tot| of a batch (dashed)", fontsize=8)
     else:
         _no_data(ax, older)
     ax.set_title("Q_tot(s, a) and its TD target y (batch means)", fontsize=10)

@@ -10,9 +10,9 @@ Two settling options beside the paper's (``TrainConfig``): a Huber TD loss (``td
 target refresh counted in updates (``target_update_updates``), which :meth:`QMixLearner.update` does
 itself (:func:`target_update_due` is then never due).
 
-Each update also keeps its statistics (:data:`UPDATE_STATS`: TD error, ``Q_tot`` and its target, gradient
-norm, whether it was clipped, the sampled transitions' age), from tensors the update has anyway and with
-one synchronisation per update (the loss's); :meth:`QMixLearner.take_stats` hands over those of the
+Each update also keeps its statistics (:data:`UPDATE_STATS`: TD error, ``Q_tot`` and its target, the
+batch's largest ``|Q_tot|``, gradient norm, whether it was clipped, the sampled transitions' age), from
+tensors the update has anyway and with one synchronisation per update (the loss's); :meth:`QMixLearner.take_stats` hands over those of the
 updates since the last call, per episode, for ``metrics.csv`` (:func:`pamerge.run_folder.with_updates`).
 
 Absent agents are masked everywhere: they take no action, their Q is excluded from the mixer, and
@@ -61,10 +61,12 @@ __all__ = [
     "UPDATE_STATS",
 ]
 
-UPDATE_STATS = ("td_error", "q_tot", "q_target", "grad_norm", "clipped", "replay_age")
+UPDATE_STATS = ("td_error", "q_tot", "q_target", "q_tot_max", "grad_norm", "clipped", "replay_age")
 """What :meth:`QMixLearner.update` keeps of each update, in this order (means over the batch ``B``):
 ``td_error`` = mean ``|y - Q_tot|`` in loss units (rewards x ``reward_scale``); ``q_tot`` = mean online
-``Q_tot(s, a)`` of the sampled transitions; ``q_target`` = mean TD target ``y``; ``grad_norm`` = the
+``Q_tot(s, a)`` of the sampled transitions; ``q_target`` = mean TD target ``y``; ``q_tot_max`` = the
+largest ``|Q_tot(s, a)|`` of the batch (not a mean: a few transitions whose value runs away show here
+first); ``grad_norm`` = the
 gradient's global L2 norm before clipping; ``clipped`` = 1 if clipping scaled it down, else 0;
 ``replay_age`` = mean age of the sampled transitions in episodes, counted back from the newest episode
 in the replay (NaN for a batch without :attr:`Batch.age <pamerge.replay.Batch.age>`)."""
@@ -509,11 +511,11 @@ class QMixLearner:
             parts = [loss.detach(), norm]
             if terms is not None:
                 q_tot, y = terms
-                parts += [(y - q_tot).abs().mean(), q_tot.mean(), y.mean()]
-            values = torch.stack(parts).tolist() + [float("nan")] * (5 - len(parts))
-        value, grad, td, q, target = values
+                parts += [(y - q_tot).abs().mean(), q_tot.mean(), y.mean(), q_tot.abs().max()]
+            values = torch.stack(parts).tolist() + [float("nan")] * (6 - len(parts))
+        value, grad, td, q, target, q_max = values
         # clip_grad_norm_ scales by max_norm / (norm + 1e-6) where that is below 1
-        self._stats.append((td, q, target, grad, float(clip > 0 and grad + 1e-6 > clip), age))
+        self._stats.append((td, q, target, q_max, grad, float(clip > 0 and grad + 1e-6 > clip), age))
         self.n_updates += 1
         every = self.train_cfg.target_update_updates
         if every > 0 and self.n_updates % every == 0:

@@ -111,6 +111,7 @@ DIAGNOSTIC_COLUMNS = (
     "td_error",
     "q_tot",
     "q_target",
+    "q_tot_max",
     "grad_norm",
     "clipped",
     "replay_age",
@@ -120,7 +121,9 @@ DIAGNOSTIC_COLUMNS = (
 learning rate of the episode's updates; means over the updates of ``td_error`` = ``|y - Q_tot(s, a)|``
 (the TD error in loss units: rewards x ``reward_scale``), ``q_tot`` = the online ``Q_tot(s, a)`` of the
 sampled transitions, ``q_target`` = their TD target ``y`` (``q_tot`` far from ``q_target``, or both
-growing without bound, is a value estimate running away), ``grad_norm`` = the gradient norm before
+growing without bound, is a value estimate running away), ``q_tot_max`` = the largest ``|Q_tot(s, a)|`` of
+each update's batch (a few transitions whose value runs away, far beyond what a discounted return can
+be, ``max |r| reward_scale / (1 - γ)``, while the mean stays sane), ``grad_norm`` = the gradient norm before
 clipping, ``clipped`` = the share of updates whose gradient was clipped (``train.grad_clip``),
 ``replay_age`` = the sampled transitions' age in episodes. NaN for an episode without updates; empty in
 the rows of a run folder written before pamerge logged them (read back as NaN)."""

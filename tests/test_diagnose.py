@@ -67,6 +67,8 @@ def test_metrics_gain_the_diagnostics_after_the_existing_columns(runs, schedule)
         assert math.isfinite(float(r["q_tot"])) and math.isfinite(float(r["q_target"]))
         # The TD error is at least |mean(y) - mean(Q_tot)| (mean |d| >= |mean d|).
         assert float(r["td_error"]) >= abs(float(r["q_target"]) - float(r["q_tot"])) - 1e-9
+        # Each batch's largest |Q_tot| is at least its mean's size, so their means keep that order.
+        assert float(r["q_tot_max"]) >= abs(float(r["q_tot"])) - 1e-9
     assert sum(float(r["replay_age"]) > 0 for r in rows if r["replay_age"] != "nan")
 
 
