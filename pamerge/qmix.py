@@ -12,8 +12,9 @@ itself (:func:`target_update_due` is then never due).
 
 Each update also keeps its statistics (:data:`UPDATE_STATS`: TD error, ``Q_tot`` and its target, the
 batch's largest ``|Q_tot|``, gradient norm, whether it was clipped, the sampled transitions' age), from
-tensors the update has anyway and with one synchronisation per update (the loss's); :meth:`QMixLearner.take_stats` hands over those of the
-updates since the last call, per episode, for ``metrics.csv`` (:func:`pamerge.run_folder.with_updates`).
+tensors the update has anyway and with one synchronisation per update (the loss's);
+:meth:`QMixLearner.take_stats` hands over those of the updates since the last call, per episode, for
+``metrics.csv`` (:func:`pamerge.run_folder.with_updates`).
 
 Absent agents are masked everywhere: they take no action, their Q is excluded from the mixer, and
 they contribute nothing to the max over next actions.
