@@ -516,7 +516,9 @@ class QMixLearner:
             values = torch.stack(parts).tolist() + [float("nan")] * (6 - len(parts))
         value, grad, td, q, target, q_max = values
         # clip_grad_norm_ scales by max_norm / (norm + 1e-6) where that is below 1
-        self._stats.append((td, q, target, q_max, grad, float(clip > 0 and grad + 1e-6 > clip), age))
+        self._stats.append(
+            (td, q, target, q_max, grad, float(clip > 0 and grad + 1e-6 > clip), age)
+        )
         self.n_updates += 1
         every = self.train_cfg.target_update_updates
         if every > 0 and self.n_updates % every == 0:
