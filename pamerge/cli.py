@@ -461,6 +461,22 @@ def _diagnose(a: argparse.Namespace) -> None:
                 f"check has by chance {n['noise_sd']:.3f}; {n['outside_band']} of {n['checks']} "
                 f"checks outside its 95% band"
             )
+    v = record["replay_values"]
+    if v is not None:
+        low, high = v["bound"]
+        print(
+            f"Q_tot on {v['samples']} replayed transitions (the last checkpoint): median "
+            f"{v['q_median']:.2f}, largest |Q_tot| {v['q_max']:.1f}; {v['outside']:.2%} outside what a "
+            f"discounted return can be [{low:.1f}, {high:.1f}]; the largest 1% of TD errors give "
+            f"{v['top1_mse_share']:.0%} of the squared error"
+        )
+        for b in v["by_age"]:
+            a0, a1 = b["ages"]
+            ages = f"{a0}-{a1 - 1}" if a1 is not None else f"{a0}+"
+            print(
+                f"  transitions {ages} episodes old: {b['n']}, {b['outside']:.2%} outside, "
+                f"mean |TD error| {b['td_abs']:.3f}, largest |Q_tot| {b['q_max']:.1f}"
+            )
     print(f"written to {record['figure']} (.svg, .json beside it)")
 
 

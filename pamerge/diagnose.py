@@ -8,7 +8,11 @@
 * the greedy policy's collisions and mean speed after each validation check (``validation.csv``, a few
   fixed scenarios) beside the same run's snapshots (``snapshots/``, written with
   ``--set train.snapshot_every=N``) evaluated on ``episodes`` held-out scenarios
-  (:func:`pamerge.evaluate.run_policies`, :func:`pamerge.seeds.eval_seeds`), with their 95% intervals.
+  (:func:`pamerge.evaluate.run_policies`, :func:`pamerge.seeds.eval_seeds`), with their 95% intervals;
+* where the folder still holds its ``checkpoint.pt`` and replay file, :func:`replay_values`: the
+  last learner's ``Q_tot`` on transitions drawn from its replay, against the range a discounted return
+  can take, by the transitions' age. A value estimate running away on a few (old) transitions shows
+  there while the per-episode means of ``metrics.csv`` stay sane.
 
 The held-out curve tells policy changes from validation noise: where it is flat and the validation checks
 swing, the swings come from checking on few scenarios; where it moves with them, the policy changes. The
@@ -39,6 +43,7 @@ from pamerge.run_folder import (
 
 __all__ = [
     "evaluate_snapshots",
+    "replay_values",
     "noise_summary",
     "diagnose",
     "diagnosis_figure",
@@ -96,6 +101,79 @@ def evaluate_snapshots(
             entry |= {key: mean, f"{key}_sd": sd, f"{key}_ci": half}
         table.append(entry)
     return table
+
+
+AGE_BINS = (0, 100, 500, 900)
+"""Where :func:`replay_values` cuts the transitions' ages (episodes back from the newest); the last bin
+is open."""
+
+
+def replay_values(
+    folder: Path | str, samples: int = 8192, *, seed: int = 0
+) -> dict[str, Any] | None:
+    """The run's last learner (``checkpoint.pt``) on ``samples`` transitions drawn from its replay file
+    (uniformly, with replacement, generator ``seed``): ``Q_tot(s, a)`` and the TD error ``y - Q_tot`` in
+    loss units against the range a discounted return can take, ``[r_min, r_max] / (1 - γ)`` with
+    ``r_min``, ``r_max`` the smallest and largest reward the replay holds (times ``reward_scale``).
+
+    Returns ``{"episodes": trained, "bound": [low, high], "q_median", "q_max", "outside": share of the
+    drawn transitions whose Q_tot lies outside the bound, "top1_mse_share": share of the batch's squared
+    TD error from its 1% largest, "by_age": [{"ages": [a0, a1], "n", "outside", "td_abs", "q_max"}]}``
+    (ages in episodes back from the newest, :data:`AGE_BINS`); None for a folder without its checkpoint
+    or replay file (a shipped run keeps neither)."""
+    from pamerge.algorithms import get_algorithm
+    from pamerge.checkpoint import load_checkpoint
+    from pamerge.config import Preset
+    from pamerge.qmix import QMixLearner
+    from pamerge.run_folder import CHECKPOINT, load_replay
+
+    folder = Path(folder)
+    if not (folder / CHECKPOINT).is_file():
+        return None
+    ck = load_checkpoint(folder / CHECKPOINT)
+    replay_file = folder / str(ck.get("replay_file", ""))
+    if not replay_file.is_file():
+        return None
+    preset = Preset.from_dict(ck["preset"])
+    tc = preset.train
+    learner = QMixLearner(
+        preset.scenario, preset.model, tc, attention=get_algorithm(ck["algo"]).attention
+    )
+    learner.load_state_dict(ck["learner"])
+    replay = load_replay(replay_file)
+    batch = replay.sample(samples, np.random.default_rng(seed))
+    q_t, y_t = learner.values_and_targets(batch, tc.reward_scale)
+    q, td = q_t.numpy(), (y_t - q_t).numpy()
+    rewards = tc.reward_scale * replay.rewards()
+    low, high = float(rewards.min()) / (1 - tc.gamma), float(rewards.max()) / (1 - tc.gamma)
+    outside = (q < low) | (q > high)
+    age = np.asarray(batch.age)
+    squared = np.sort(td**2)[::-1]
+    by_age = []
+    for a0, a1 in zip(AGE_BINS, (*AGE_BINS[1:], None)):
+        m = (age >= a0) & (age < (a1 if a1 is not None else np.inf))
+        if m.any():
+            by_age.append(
+                {
+                    "ages": [a0, a1],
+                    "n": int(m.sum()),
+                    "outside": float(outside[m].mean()),
+                    "td_abs": float(np.abs(td[m]).mean()),
+                    "q_max": float(np.abs(q[m]).max()),
+                }
+            )
+    return {
+        "episodes": int(ck["episode"]),
+        "samples": samples,
+        "bound": [low, high],
+        "q_median": float(np.median(q)),
+        "q_max": float(np.abs(q).max()),
+        "outside": float(outside.mean()),
+        "top1_mse_share": float(
+            squared[: max(1, len(td) // 100)].sum() / max(squared.sum(), 1e-30)
+        ),
+        "by_age": by_age,
+    }
 
 
 def noise_summary(
@@ -292,7 +370,8 @@ def diagnose(
     :func:`diagnosis_figure` to ``out`` (default ``folder/diagnosis.png``; an ``.svg`` beside it) and
     write the numbers beside it as JSON (``out`` with suffix ``.json``: the held-out rows and
     :func:`noise_summary` for collisions and mean speed, over all checks and over the second half of
-    training). Returns that record, with ``"figure"``."""
+    training; :func:`replay_values`, None without the checkpoint and replay). Returns that record,
+    with ``"figure"``."""
     from pamerge.checkpoint import check_writable_file
 
     folder = Path(folder)
@@ -317,6 +396,7 @@ def diagnose(
             for k in ("collisions", "mean_speed")
         },
         "diagnostics": [k for k in DIAGNOSTIC_COLUMNS if k in metrics],
+        "replay_values": replay_values(folder),
         "figure": str(out),
     }
     out.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")

@@ -435,6 +435,12 @@ class QMixLearner:
         """
         return self._loss(*_loss_inputs(batch, reward_scale))
 
+    def values_and_targets(self, batch: Batch, reward_scale: float = 1.0) -> tuple[Tensor, Tensor]:
+        """The online ``Q_tot(s, a)`` and the TD target ``y`` of ``batch``, ``(B,)`` each, without a
+        gradient: what :meth:`loss` compares (``pamerge.diagnose.replay_values`` reads them)."""
+        with torch.no_grad():
+            return self._terms(*_loss_inputs(batch, reward_scale))
+
     def _loss(self, *inputs: Tensor) -> Tensor:
         """:meth:`loss` on tensors (see :func:`_loss_inputs` and :meth:`_terms`)."""
         return self._td_loss(*self._terms(*inputs))

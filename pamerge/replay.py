@@ -223,6 +223,10 @@ class ReplayBuffer:
         batch.age = self.episode[(self.pos - 1) % self.capacity] - self.episode[idx]  # (B,)
         return batch
 
+    def rewards(self) -> np.ndarray:
+        """The rewards of the complete transitions held (those :meth:`sample` draws from), unscaled."""
+        return self.reward[np.flatnonzero(self._has_next[: self.size])]
+
     def allowed_actions(self, idx: np.ndarray) -> np.ndarray:
         """``(B, N, A)`` bool: the shield's allowed actions stored with records ``idx`` (``masks`` only)."""
         return np.unpackbits(self.allowed[idx], axis=-1, count=self.n_actions).astype(bool)

@@ -16,7 +16,7 @@ import torch
 from pamerge.checkpoint import load_checkpoint
 from pamerge.cli import main
 from pamerge.config import PRESETS
-from pamerge.diagnose import diagnose, noise_summary
+from pamerge.diagnose import diagnose, noise_summary, replay_values
 from pamerge.run_folder import (
     DIAGNOSTIC_COLUMNS,
     METRICS_COLUMNS,
@@ -154,6 +154,7 @@ def test_diagnose_evaluates_the_snapshots_and_draws_the_figure(runs, tmp_path, c
     assert all(h["scenarios"] == 2 for h in record["held_out"])
     assert record["noise"]["collisions"]["checks"] == 3  # tiny validates after every episode
     assert record["diagnostics"] == list(DIAGNOSTIC_COLUMNS)
+    assert record["replay_values"]["samples"] == 8192 and "replayed transitions" in printed
     # The snapshots' held-out rows are pamerge evaluate's numbers for those files.
     from pamerge.evaluate import PolicySpec, run_policies
     from pamerge.seeds import eval_seeds
@@ -167,6 +168,31 @@ def test_diagnose_evaluates_the_snapshots_and_draws_the_figure(runs, tmp_path, c
     assert record["held_out"][-1]["collisions"] == pytest.approx(
         np.mean([r["collisions"] for r in rows])
     )
+
+
+def test_replay_values_put_q_tot_against_the_return_bound(runs, tmp_path):
+    """The last learner on its own replay: a sane run stays inside the bound on a tiny run; scaling
+    the utility network's output layer up makes its values leave it; no checkpoint, no answer."""
+    import shutil
+
+    v = replay_values(runs["sequential"], 512)
+    low, high = v["bound"]
+    assert low < 0 < high and v["episodes"] == PRESETS["tiny"].train.episodes
+    assert sum(b["n"] for b in v["by_age"]) == 512 and 0 <= v["outside"] <= 1
+    assert 0 < v["top1_mse_share"] <= 1 and v["q_max"] >= abs(v["q_median"])
+    assert v == replay_values(runs["sequential"], 512)  # seeded
+    blown = tmp_path / "blown"
+    shutil.copytree(runs["sequential"], blown)
+    ck = torch.load(blown / "checkpoint.pt", weights_only=False)
+    head = [k for k in ck["learner"]["agent"] if k.startswith("q_head") and k.endswith("weight")][
+        -1
+    ]
+    ck["learner"]["agent"][head] *= 1e4
+    torch.save(ck, blown / "checkpoint.pt")
+    w = replay_values(blown, 512)
+    assert w["outside"] > 0.5 and w["q_max"] > 10 * high
+    (blown / "checkpoint.pt").unlink()
+    assert replay_values(blown) is None
 
 
 def test_diagnose_an_older_run_without_diagnostics_or_snapshots(runs, tmp_path):
