@@ -258,9 +258,11 @@ def diagnosis_figure(
     title: str = "",
     out: Path | str | None = None,
     window: int = 10,
+    values: Mapping[str, Any] | None = None,
 ) -> Any:
     """The figure of :func:`diagnose` from a run's tables (``read_metrics``, ``read_validation``) and
-    :func:`evaluate_snapshots`' rows; written to ``out`` (``.png`` and ``.svg``) unless None."""
+    :func:`evaluate_snapshots`' rows; written to ``out`` (``.png`` and ``.svg``) unless None.
+    ``values`` (:func:`replay_values`) adds its numbers to the ``Q_tot`` panel."""
     import matplotlib.pyplot as plt
 
     from pamerge.plots import COLORS, _finish, smooth
@@ -287,6 +289,21 @@ def diagnosis_figure(
             twin.set_ylabel("largest |Q_tot| of a batch (dashed)", fontsize=8)
     else:
         _no_data(ax, older)
+    if values is not None:
+        low, high = values["bound"]
+        ax.text(
+            0.98,
+            0.03,
+            f"last learner on {values['samples']} replayed transitions:\n"
+            f"{values['outside']:.2%} of Q_tot outside [{low:.0f}, {high:.0f}],\n"
+            f"largest |Q_tot| {values['q_max']:.0f}; top 1% of TD errors:\n"
+            f"{values['top1_mse_share']:.0%} of the squared error",
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize=7,
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"},
+        )
     ax.set_title("Q_tot(s, a) and its TD target y (batch means)", fontsize=10)
     ax = axes[0, 2]
     if _plot_columns(ax, x, metrics, ["grad_norm"], ["#2ca02c"], window):
@@ -300,6 +317,7 @@ def diagnosis_figure(
     ax.set_title("gradient norm before clipping", fontsize=10)
     ax = axes[1, 0]
     if _plot_columns(ax, x, metrics, ["lr"], ["#9467bd"], 1):
+        ax.set_ylim(0, 1.05 * np.nanmax(metrics["lr"]))  # from 0: a constant rate reads as one
         twin = ax.twinx()
         twin.plot(x, metrics["replay_age"], color="#8c564b", lw=1.0, ls="--")
         twin.set_ylabel("replay age, episodes (dashed)", fontsize=8)
@@ -385,7 +403,8 @@ def diagnose(
     title = f"{folder.name}: {run.algo}, preset {run.preset.name}, seed {run.seed}"
     import matplotlib.pyplot as plt
 
-    plt.close(diagnosis_figure(metrics, validation, held_out, title=title, out=out))
+    values = replay_values(folder)
+    plt.close(diagnosis_figure(metrics, validation, held_out, title=title, out=out, values=values))
     record = {
         "run": str(folder),
         "held_out": held_out,
@@ -396,7 +415,7 @@ def diagnose(
             for k in ("collisions", "mean_speed")
         },
         "diagnostics": [k for k in DIAGNOSTIC_COLUMNS if k in metrics],
-        "replay_values": replay_values(folder),
+        "replay_values": values,
         "figure": str(out),
     }
     out.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
