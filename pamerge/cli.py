@@ -104,13 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--checkpoint",
-        action="extend",
+        action="append",
         nargs="+",
         default=[],
         metavar="[LABEL=]PATH",
         help="policy.pt/checkpoint.pt files (several, or repeated); results are grouped by LABEL, "
         "by default the algorithm, so training seeds of one algorithm are pooled (one label, one "
-        "preset); a path that exists is read whole, '=' and all",
+        "preset); a LABEL= also labels the unlabelled paths after it in the same --checkpoint; a "
+        "path that exists is read whole, '=' and all",
     )
     e.add_argument(
         "--policy",
@@ -333,11 +334,11 @@ def _train(a: argparse.Namespace) -> None:
 
 def _evaluate(a: argparse.Namespace) -> None:
     from pamerge.checkpoint import check_writable_file
-    from pamerge.evaluate import PolicySpec, checkpoint_specs, evaluate, write_json
+    from pamerge.evaluate import PolicySpec, checkpoint_specs, evaluate, label_groups, write_json
     from pamerge.plots import summary_table
 
     check_writable_file(a.out, "--out")  # before any episode runs
-    specs, first = checkpoint_specs(a.checkpoint, out=a.out)
+    specs, first = checkpoint_specs(label_groups(a.checkpoint), out=a.out)
     preset = get_preset(a.preset) if a.preset else first
     for name in a.policy:
         if name in ALGOS:

@@ -81,6 +81,7 @@ from pamerge.stats import confidence_interval, paired_difference  # re-exported:
 __all__ = [
     "PolicySpec",
     "parse_checkpoint_arg",
+    "label_groups",
     "checkpoint_specs",
     "EVAL_SEED_BASE",
     "HELD_OUT",
@@ -163,11 +164,26 @@ def parse_checkpoint_arg(arg: str) -> tuple[str | None, str]:
     return label, path
 
 
+def label_groups(groups: Sequence[Sequence[str]]) -> list[str]:
+    """The arguments of repeated ``--checkpoint`` options as one list, each ``LABEL=`` carried to the
+    unlabelled paths after it in the same option: ``--checkpoint final=a/policy.pt b/policy.pt``
+    labels both ``final`` (a label ends with its option; the next label takes over from there)."""
+    flat: list[str] = []
+    for group in groups:
+        label = None
+        for arg in group:
+            own, path = parse_checkpoint_arg(arg)
+            label = own or label
+            flat.append(arg if own or label is None else f"{label}={path}")
+    return flat
+
+
 def checkpoint_specs(
     args: Sequence[str], out: Path | str | None = None
 ) -> tuple[list[PolicySpec], Preset | None]:
-    """The specs of ``pamerge evaluate --checkpoint ARG ...`` (:func:`parse_checkpoint_arg`) and the
-    preset of the first checkpoint (None for no ``args``); every checkpoint is loaded and checked.
+    """The specs of ``pamerge evaluate --checkpoint ARG ...`` (:func:`parse_checkpoint_arg`; the
+    options' labels carried by :func:`label_groups`) and the preset of the first checkpoint (None for
+    no ``args``); every checkpoint is loaded and checked.
 
     Refused with one line: ``out`` (the result file) being one of the checkpoints, which it would
     overwrite, and one label pooling checkpoints of different presets (their episodes would be

@@ -15,6 +15,7 @@ from pamerge.evaluate import (
     checkpoint_specs,
     eval_seeds,
     evaluate,
+    label_groups,
     merge_results,
     parse_checkpoint_arg,
     run_policies,
@@ -301,6 +302,19 @@ def test_a_checkpoint_path_holding_an_equals_sign_is_read_whole(policy_file, tmp
         parse_checkpoint_arg(f"={odd}")
     specs, preset = checkpoint_specs([str(odd), f"seeds={odd}"])
     assert [s.key for s in specs] == ["pa-qmix", "seeds"] and preset == QUICK
+
+
+def test_a_label_labels_the_paths_after_it_in_its_option(policy_file, tmp_path):
+    other = tmp_path / "other.pt"
+    other.write_bytes(policy_file.read_bytes())
+    a, b = str(policy_file), str(other)
+    # --checkpoint final=A B --checkpoint A best=B A: a label ends with its option
+    flat = label_groups([[f"final={a}", b], [a, f"best={b}", a]])
+    assert flat == [f"final={a}", f"final={b}", a, f"best={b}", f"best={a}"]
+    specs, _ = checkpoint_specs(flat)
+    assert [s.key for s in specs] == ["final", "final", "pa-qmix", "best", "best"]
+    with pytest.raises(CheckpointError, match="no such file"):  # a carried label does not hide it
+        checkpoint_specs(label_groups([[f"final={a}", str(tmp_path / "missing.pt")]]))
 
 
 def test_the_result_file_may_not_be_an_input_checkpoint(policy_file, tmp_path):
