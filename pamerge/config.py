@@ -724,13 +724,28 @@ PRESETS: dict[str, Preset] = {
             validation_episodes=5,
         ),
     ),
-    # The paper: Tables I-III as they are, and three choices the paper leaves open, set for 2 cores:
+    # The paper: Tables I-III as they are, and four choices the paper leaves open, set for 2 cores:
     # rewards x0.01 in the loss and double-Q targets (the small preset's stabilisers); one update of 256
-    # per 32 env steps, DQN's replay ratio of 8 samples per transition; validation every 20 episodes.
-    # The README's "Presets" says why, with the measurements. The update is compiled (TrainConfig.compile):
-    # its ~30 000 updates repay the compile time, which the small preset's ~6 000 do not ("Performance").
+    # per 32 env steps, DQN's replay ratio of 8 samples per transition; validation every 20 episodes;
+    # and the learning rate decaying linearly from Table I's 1e-4 to a tenth of it by the last episode
+    # (the paper gives no schedule): with it the final policy no longer depends on where training
+    # stopped as much as with the constant rate ("paper-table1" below). The README's "Presets" and the
+    # results page say why, with the measurements. The update is compiled (TrainConfig.compile): its
+    # ~30 000 updates repay the compile time, which the small preset's ~6 000 do not ("Performance").
     "paper": Preset(
         name="paper",
+        train=TrainConfig(
+            update_every=32,
+            reward_scale=0.01,
+            double_q=True,
+            validate_every=20,
+            compile=True,
+            lr_decay_to=0.1,
+        ),
+    ),
+    # The paper with Table I's learning rate as the paper states it: constant 1e-4. Otherwise "paper".
+    "paper-table1": Preset(
+        name="paper-table1",
         train=TrainConfig(
             update_every=32, reward_scale=0.01, double_q=True, validate_every=20, compile=True
         ),

@@ -66,8 +66,17 @@ def test_configs_are_frozen() -> None:
 
 
 def test_presets() -> None:
-    assert set(PRESETS) == {"tiny", "small", "paper"}
+    assert set(PRESETS) == {"tiny", "small", "paper", "paper-table1"}
     assert get_preset("paper").scenario == ScenarioConfig()
+    # paper-table1 is the paper preset with Table I's constant learning rate, and nothing else changed
+    paper, table1 = get_preset("paper"), get_preset("paper-table1")
+    assert (paper.train.lr, paper.train.lr_decay_to, table1.train.lr_decay_to) == (1e-4, 0.1, 1.0)
+    assert dataclasses.replace(table1.train, lr_decay_to=0.1) == paper.train
+    assert (table1.scenario, table1.reward, table1.model) == (
+        paper.scenario,
+        paper.reward,
+        paper.model,
+    )
     assert get_preset("tiny").scenario.n_vehicles < get_preset("small").scenario.n_vehicles <= 16
     with pytest.raises(ValueError, match="unknown preset 'huge'.*paper.*small.*tiny"):
         get_preset("huge")
