@@ -127,7 +127,7 @@ def test_a_preset_gives_the_scenario_and_the_reward() -> None:
     [
         (
             {"preset": "huge"},
-            r"preset = 'huge' is invalid: must be one of \['paper', 'small', 'tiny'\]",
+            r"preset = 'huge' is invalid: must be one of \['paper', 'paper-table1', 'small', 'tiny'\]",
         ),
         ({"preset": 3}, "preset = 3 is invalid"),
         ({"preset": "tiny", "scenario": TINY}, "preset and scenario are both given"),
