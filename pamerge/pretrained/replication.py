@@ -77,7 +77,7 @@ def replication(folder: Path | str) -> dict[str, Any]:
         for algo in ALGOS
         for run in sorted((folder / algo).glob("seed*"))
     }
-    pairs = [(a, b) for a, b in (("pa-qmix", "vqmix"), ("pa-qmix-final", "vqmix-final"))]
+    pairs = (("pa-qmix", "vqmix"), ("pa-qmix-final", "vqmix-final"))
     summary = seed_summary(evaluation, metrics=METRICS, compare_pairs=pairs)
     within = {}
     for algo in ALGOS:
