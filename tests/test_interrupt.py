@@ -226,6 +226,32 @@ def test_a_signal_stops_a_sweep_its_tasks_and_its_local_ray(
     assert c.sumo_folders() == [], "the training task did not close its simulation"
 
 
+
+@needs_proc
+@pytest.mark.slow
+def test_ctrl_c_stops_a_sweeps_evaluation(command, tmp_path: Path) -> None:
+    """The evaluation phase too (a trained run, then its evaluation, one task per policy): Ctrl-C stops
+    the tasks with their simulations and Ray, and no evaluation.json is written."""
+    pytest.importorskip("ray")
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--preset", "tiny", "--algo", "vqmix", "--seeds", "0", "--num-cpus", "1"]
+    argv += ["--baselines", "idm", "--out", str(out)]
+    trained = subprocess.run(
+        [sys.executable, "-m", "pamerge.cli", *argv, "--eval-episodes", "0"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert trained.returncode == 0, trained.stderr[-2000:]
+    c = command([*argv, "--eval-episodes", "500"])
+    c.wait_until(lambda: len(c.sumo_folders()) >= 1, "an evaluation task's simulation")
+    rc, _, err = c.stop(signal.SIGINT, group=True)
+    assert rc == 130 and "Traceback" not in err, err
+    assert "pamerge: interrupted; run the same sweep again" in err
+    assert c.left() == [], "Ray's processes outlived the sweep"
+    assert c.sumo_folders() == [], "the evaluation task did not close its simulation"
+    assert not (out / "evaluation.json").exists()
+
 SCRIPTS = {
     "evaluate": (
         "import sys\n"
