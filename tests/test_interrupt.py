@@ -226,7 +226,6 @@ def test_a_signal_stops_a_sweep_its_tasks_and_its_local_ray(
     assert c.sumo_folders() == [], "the training task did not close its simulation"
 
 
-
 @needs_proc
 @pytest.mark.slow
 def test_ctrl_c_stops_a_sweeps_evaluation(command, tmp_path: Path) -> None:
@@ -251,6 +250,7 @@ def test_ctrl_c_stops_a_sweeps_evaluation(command, tmp_path: Path) -> None:
     assert c.left() == [], "Ray's processes outlived the sweep"
     assert c.sumo_folders() == [], "the evaluation task did not close its simulation"
     assert not (out / "evaluation.json").exists()
+
 
 SCRIPTS = {
     "evaluate": (
