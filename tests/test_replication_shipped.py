@@ -76,6 +76,58 @@ def test_replication_json_is_recomputed_from_the_shipped_files() -> None:
     assert set(shipped["runs"]) == {f"{a}/seed{s}" for a in ALGOS for s in range(5)}
 
 
+def test_validation20_trains_the_same_runs_again_with_20_validation_scenarios() -> None:
+    v20 = FOLDER / "validation20"
+    runs = sorted(v20.glob("*/seed*"))
+    assert runs, "no run in validation20/"
+    evaluation = json.loads((v20 / "evaluation.json").read_text())
+    assert evaluation["config"]["seeds"] == [10**9, 10**9 + 99]
+    for run in runs:
+        assert {p.name for p in run.iterdir()} == FILES - {"policy.pt"}, (
+            run
+        )  # its policy: the first run's
+        config = json.loads((run / "config.json").read_text())
+        first = json.loads((FOLDER / run.parent.name / run.name / "config.json").read_text())
+        assert config["preset"]["train"]["validation_episodes"] == 20
+        assert first["preset"]["train"]["validation_episodes"] == 5
+        config["preset"]["train"]["validation_episodes"] = 5
+        config["preset"]["name"] = first["preset"]["name"]
+        assert config == first, run  # nothing else differs
+        rows = evaluation["episodes"][f"{run.parent.name}-val20"]
+        mine = [
+            r
+            for r in rows
+            if r["source"].endswith(f"validation20/{run.parent.name}/{run.name}/best.pt")
+        ]
+        assert len(mine) == 100, run
+    shipped = json.loads((FOLDER / "replication.json").read_text())["validation20"]
+    assert all(r["same_training"] for r in shipped["runs"].values())
+    assert set(shipped["runs"]) == {f"{r.parent.name}/{r.name}" for r in runs}
+
+
+def test_the_huber_candidate_differs_from_the_replication_in_its_td_loss_only() -> None:
+    folder = PRETRAINED_DIR / "paper" / "candidates" / "huber"
+    runs = sorted(folder.glob("pa-qmix/seed*"))
+    assert len(runs) >= 3, "a candidate is measured on three seeds or more"
+    evaluation = json.loads((folder / "evaluation.json").read_text())
+    assert evaluation["config"]["seeds"] == [10**9, 10**9 + 99]
+    for run in runs:
+        assert {p.name for p in run.iterdir()} == FILES, run
+        config = json.loads((run / "config.json").read_text())
+        first = json.loads((FOLDER / "pa-qmix" / run.name / "config.json").read_text())
+        assert config["preset"]["train"]["td_loss"] == "huber"
+        config["preset"]["train"]["td_loss"] = "mse"
+        config["preset"]["name"] = first["preset"]["name"]
+        assert config == first, run
+        for label, kind in (("pa-qmix-huber", "best.pt"), ("pa-qmix-huber-final", "policy.pt")):
+            rows = [
+                r
+                for r in evaluation["episodes"][label]
+                if r["source"].endswith(f"{run.name}/{kind}")
+            ]
+            assert len(rows) == 100, (run, label)
+
+
 def test_replication_needs_the_same_scenarios(tmp_path) -> None:
     for name in ("evaluation.json", "table1.json"):
         (tmp_path / name).write_text((FOLDER / name).read_text())

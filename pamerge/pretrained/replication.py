@@ -14,7 +14,14 @@ trained with Table I's constant learning rate on the same scenarios (``table1.js
 * ``final_within_best``: per algorithm, whether the final policies' mean held-out collisions lie inside
   the seed-level 95% interval of the ``best.pt`` mean (the result no longer depends on where training
   stopped);
-* ``against_table1``: the seed-level summary of the Table I runs and the tests decay vs constant.
+* ``against_table1``: the seed-level summary of the Table I runs and the tests decay vs constant;
+* ``validation20`` (when the folder has ``validation20/``): the same runs trained again with validation
+  on 20 fixed scenarios instead of 5 (``--set train.validation_episodes=20``; validating draws nothing
+  from the run's generator, so training is the same, which is checked: ``same_training``, every
+  ``metrics.csv`` column both runs logged, but the wall time, equal). Per run :func:`pamerge.validation.settled` on both
+  validation sets and the episode of each ``best.pt``; the count settled; and, from
+  ``validation20/evaluation.json`` (label ``<algo>-val20``: the ``best.pt`` chosen on 20 scenarios, on
+  the same held-out scenarios), the seed-level summary with ``final_within_best`` for those seeds.
 
 Nothing is run: it is arithmetic on the shipped files, so the test suite recomputes it.
 """
@@ -28,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from pamerge.run_folder import read_csv, read_metrics
-from pamerge.stats import seed_summary
-from pamerge.validation import settled
+from pamerge.run_folder import RunConfig, read_config, read_csv, read_metrics
+from pamerge.stats import seed_interval, seed_summary
+from pamerge.validation import better, settled
 
 ALGOS = ("pa-qmix", "vqmix")
 METRICS = (
@@ -60,6 +67,95 @@ def run_record(folder: Path) -> dict[str, Any]:
         "last_200": {k: float(np.mean(m[k][-200:])) for k in CURVE_METRICS},
         "wall_min": float(m["wall_time"][-1]) / 60.0,
     }
+
+
+def best_episode(folder: Path) -> int:
+    """The episode of the check that ``best.pt`` keeps, found again from ``validation.csv`` under
+    :data:`pamerge.validation.BEST_RULE` (the run's ``v_min`` from its ``config.json``)."""
+    v_min = RunConfig.from_json(read_config(folder)).preset.scenario.v_min
+    best = None
+    for row in read_csv(folder / "validation.csv"):
+        if better(row, best, v_min):
+            best = row
+    if best is None:
+        raise ValueError(f"{folder / 'validation.csv'} has no check")
+    return int(best["episode"])
+
+
+def _same_training(a: Path, b: Path) -> bool:
+    """Whether two runs' ``metrics.csv`` agree in every column both have but the wall time (a run made
+    before a column was added to the log lacks it: ``q_tot_max``)."""
+    ma, mb = read_metrics(a), read_metrics(b)
+    keys = (set(ma) & set(mb)) - {"wall_time"}
+    return len(ma["episode"]) == len(mb["episode"]) and all(
+        np.array_equal(ma[k], mb[k], equal_nan=True) for k in keys
+    )
+
+
+def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
+    """The ``validation20`` section of ``replication.json`` (see the module docstring)."""
+    v20 = folder / "validation20"
+    runs = {}
+    for algo in ALGOS:
+        for run in sorted((v20 / algo).glob("seed*")):
+            first = folder / algo / run.name
+            episodes = len(read_metrics(run)["episode"])
+            runs[f"{algo}/{run.name}"] = {
+                "same_training": _same_training(run, first),
+                "settled_5": settled(read_csv(first / "validation.csv"), episodes),
+                "settled_20": settled(read_csv(run / "validation.csv"), episodes),
+                "best_episode_5": best_episode(first),
+                "best_episode_20": best_episode(run),
+            }
+    v_eval = json.loads((v20 / "evaluation.json").read_text())
+    if v_eval["config"]["seeds"] != evaluation["config"]["seeds"]:
+        raise ValueError(
+            f"validation20/evaluation.json ran other scenarios ({v_eval['config']['seeds']} and "
+            f"{evaluation['config']['seeds']}); compare runs on the same held-out scenarios"
+        )
+    summary = seed_summary(v_eval, metrics=METRICS, compare_pairs=())
+    within = {}
+    for algo in ALGOS:
+        label = f"{algo}-val20"
+        if label not in summary["labels"]:
+            continue
+        best = summary["labels"][label]["collisions"]
+        # the final policies of the same runs (the same weights: the training is the same)
+        seeds = {Path(s).parent.name for s in best["per_seed"]}
+        finals = [
+            float(np.mean([r["collisions"] for r in rows]))
+            for name, rows in _by_source(evaluation["episodes"][f"{algo}-final"]).items()
+            if Path(name).parent.name in seeds
+        ]
+        final = seed_interval(finals)
+        within[algo] = {
+            "seeds": sorted(seeds),
+            "best_mean": best["mean"],
+            "best_low": best["low"],
+            "best_high": best["high"],
+            "final_mean": final["mean"],
+            "within": bool(best["low"] <= final["mean"] <= best["high"]),
+        }
+    return {
+        "runs": runs,
+        "settled_5": {
+            a: sum(r["settled_5"]["settled"] for k, r in runs.items() if k.startswith(f"{a}/"))
+            for a in ALGOS
+        },
+        "settled_20": {
+            a: sum(r["settled_20"]["settled"] for k, r in runs.items() if k.startswith(f"{a}/"))
+            for a in ALGOS
+        },
+        "summary": {"labels": summary["labels"], "method": summary["method"]},
+        "final_within_best": within,
+    }
+
+
+def _by_source(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(str(r["source"]), []).append(r)
+    return groups
 
 
 def replication(folder: Path | str) -> dict[str, Any]:
@@ -99,7 +195,7 @@ def replication(folder: Path | str) -> dict[str, Any]:
     against = seed_summary(
         both, metrics=("collisions", "mean_speed", "reward"), compare_pairs=t_pairs
     )
-    return {
+    record = {
         "runs": runs,
         "settled": {
             algo: sum(r["settled"]["settled"] for k, r in runs.items() if k.startswith(f"{algo}/"))
@@ -112,6 +208,9 @@ def replication(folder: Path | str) -> dict[str, Any]:
             "tests": against["tests"],
         },
     }
+    if (folder / "validation20").is_dir():
+        record["validation20"] = validation20(folder, evaluation)
+    return record
 
 
 def main(argv: list[str]) -> int:
@@ -126,6 +225,9 @@ def main(argv: list[str]) -> int:
         f"written {folder / 'replication.json'}: settled {record['settled']}, final within best.pt's "
         f"interval {within}"
     )
+    if "validation20" in record:
+        v20 = record["validation20"]
+        print(f"validation on 20 scenarios: settled {v20['settled_20']} (on 5: {v20['settled_5']})")
     return 0
 
 
