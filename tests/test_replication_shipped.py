@@ -83,9 +83,8 @@ def test_validation20_trains_the_same_runs_again_with_20_validation_scenarios() 
     evaluation = json.loads((v20 / "evaluation.json").read_text())
     assert evaluation["config"]["seeds"] == [10**9, 10**9 + 99]
     for run in runs:
-        assert {p.name for p in run.iterdir()} == FILES - {"policy.pt"}, (
-            run
-        )  # its policy: the first run's
+        # no policy.pt: the final weights are the first run's
+        assert {p.name for p in run.iterdir()} == FILES - {"policy.pt"}, run
         config = json.loads((run / "config.json").read_text())
         first = json.loads((FOLDER / run.parent.name / run.name / "config.json").read_text())
         assert config["preset"]["train"]["validation_episodes"] == 20

@@ -18,8 +18,9 @@ trained with Table I's constant learning rate on the same scenarios (``table1.js
 * ``validation20`` (when the folder has ``validation20/``): the same runs trained again with validation
   on 20 fixed scenarios instead of 5 (``--set train.validation_episodes=20``; validating draws nothing
   from the run's generator, so training is the same, which is checked: ``same_training``, every
-  ``metrics.csv`` column both runs logged, but the wall time, equal). Per run :func:`pamerge.validation.settled` on both
-  validation sets and the episode of each ``best.pt``; the count settled; and, from
+  ``metrics.csv`` column both runs logged, but the wall time, equal). Per run
+  :func:`pamerge.validation.settled` on both validation sets and the episode of each ``best.pt``; the
+  count settled; and, from
   ``validation20/evaluation.json`` (label ``<algo>-val20``: the ``best.pt`` chosen on 20 scenarios, on
   the same held-out scenarios), the seed-level summary with ``final_within_best`` for those seeds.
 
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from pamerge.run_folder import RunConfig, read_config, read_csv, read_metrics
-from pamerge.stats import seed_interval, seed_summary
+from pamerge.stats import seed_interval, seed_means, seed_summary
 from pamerge.validation import better, settled
 
 ALGOS = ("pa-qmix", "vqmix")
@@ -123,8 +124,10 @@ def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
         # the final policies of the same runs (the same weights: the training is the same)
         seeds = {Path(s).parent.name for s in best["per_seed"]}
         finals = [
-            float(np.mean([r["collisions"] for r in rows]))
-            for name, rows in _by_source(evaluation["episodes"][f"{algo}-final"]).items()
+            mean
+            for name, mean in seed_means(
+                evaluation["episodes"][f"{algo}-final"], "collisions"
+            ).items()
             if Path(name).parent.name in seeds
         ]
         final = seed_interval(finals)
@@ -149,13 +152,6 @@ def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
         "summary": {"labels": summary["labels"], "method": summary["method"]},
         "final_within_best": within,
     }
-
-
-def _by_source(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    groups: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        groups.setdefault(str(r["source"]), []).append(r)
-    return groups
 
 
 def replication(folder: Path | str) -> dict[str, Any]:
