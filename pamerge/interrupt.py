@@ -18,6 +18,7 @@ stay behind. The pieces, used by the CLI, evaluation's worker pool and the sweep
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -69,6 +70,29 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise Terminated()
 
 
+def _redeliver(unraisable: Any) -> None:
+    """``sys.unraisablehook`` while :func:`terminate_raises` is active (and in workers): a
+    :class:`Terminated` or ``KeyboardInterrupt`` that a handler raised inside a callback from C (ctypes,
+    numba's llvmlite compiling) cannot propagate and would be printed and lost, so its signal is sent
+    again a moment later, when the main thread is most likely back in Python; anything else goes to the
+    hook that was there before."""
+    exc = unraisable.exc_value
+    if isinstance(exc, (Terminated, KeyboardInterrupt)) and _main_thread():
+        signum = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
+        if signum == signal.SIGTERM:
+            signal.signal(signal.SIGTERM, _raise_terminated)  # it set SIG_IGN, but raised nothing
+        main = threading.main_thread().ident
+        threading.Timer(REDELIVER_DELAY, signal.pthread_kill, (main, signum)).start()
+        return
+    _previous_hook(unraisable)
+
+
+REDELIVER_DELAY = 0.05
+"""Seconds after a swallowed signal exception until :func:`_redeliver` sends its signal again."""
+
+_previous_hook = sys.unraisablehook
+
+
 @contextmanager
 def terminate_raises() -> Iterator[None]:
     """While active, SIGTERM raises :class:`Terminated` in the main thread (elsewhere: a no-op, Python
@@ -80,12 +104,14 @@ def terminate_raises() -> Iterator[None]:
     if _SEEN.depth == 0:
         _SEEN.sigterm = False
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    hook, sys.unraisablehook = sys.unraisablehook, _redeliver
     _SEEN.depth += 1
     try:
         yield
     finally:
         _SEEN.depth -= 1
         signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook = hook
 
 
 def sigterm_seen() -> bool:
@@ -101,6 +127,7 @@ def worker_init() -> None:
     it exits with 143, quietly (``multiprocessing`` prints no traceback for a ``SystemExit``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _raise_terminated)
+    sys.unraisablehook = _redeliver
 
 
 @contextmanager

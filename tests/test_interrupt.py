@@ -331,3 +331,22 @@ def test_keep_handlers_undoes_a_library_that_replaces_them() -> None:
         with keep_handlers():
             signal.signal(signal.SIGTERM, lambda *a: sys.exit(15))  # what ray.init does
         assert signal.getsignal(signal.SIGTERM) is mine
+
+
+@pytest.mark.parametrize(
+    "signum, raised", [(signal.SIGTERM, Terminated), (signal.SIGINT, KeyboardInterrupt)]
+)
+def test_a_signal_swallowed_by_a_c_callback_is_delivered_after_it(signum, raised, capsys) -> None:
+    """A handler's exception inside a callback from C (ctypes here; numba's llvmlite in real runs) cannot
+    propagate: the signal is sent again once the callback has returned, and nothing is printed."""
+    import ctypes
+
+    callback = ctypes.CFUNCTYPE(None)(lambda: signal.raise_signal(signum))
+    reached = False
+    with pytest.raises(raised):
+        with terminate_raises():
+            callback()  # the handler raises in here; ctypes swallows it
+            reached = True
+            time.sleep(5.0)  # the signal again, within this
+    assert reached
+    assert "Traceback" not in capsys.readouterr().err
