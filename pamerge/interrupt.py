@@ -17,6 +17,7 @@ stay behind. The pieces, used by the CLI, evaluation's worker pool and the sweep
 
 from __future__ import annotations
 
+import _thread
 import signal
 import sys
 import threading
@@ -33,6 +34,7 @@ __all__ = [
     "worker_init",
     "signals_held",
     "keep_handlers",
+    "redeliver_swallowed",
 ]
 
 SIGINT_STATUS = 128 + signal.SIGINT
@@ -81,10 +83,19 @@ def _redeliver(unraisable: Any) -> None:
         signum = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
         if signum == signal.SIGTERM:
             signal.signal(signal.SIGTERM, _raise_terminated)  # it set SIG_IGN, but raised nothing
-        main = threading.main_thread().ident
-        threading.Timer(REDELIVER_DELAY, signal.pthread_kill, (main, signum)).start()
+        if signum == signal.SIGTERM:
+            main = threading.main_thread().ident
+            threading.Timer(REDELIVER_DELAY, signal.pthread_kill, (main, signum)).start()
+        else:  # as Ray cancels a task: the SIGINT handler's effect, whatever the OS-level disposition
+            threading.Timer(REDELIVER_DELAY, _thread.interrupt_main).start()
         return
     _previous_hook(unraisable)
+
+
+def redeliver_swallowed() -> None:
+    """Install :func:`_redeliver` as ``sys.unraisablehook`` for the rest of this process (a Ray task's
+    worker: its cancel raises ``KeyboardInterrupt``, which may land inside numba's compiler callback)."""
+    sys.unraisablehook = _redeliver
 
 
 REDELIVER_DELAY = 0.05

@@ -225,8 +225,10 @@ def _train_task(
     """
     import torch
 
+    from pamerge.interrupt import redeliver_swallowed
     from pamerge.train import train
 
+    redeliver_swallowed()
     t0 = time.perf_counter()
     resume = (Path(folder) / "checkpoint.pt").exists()
     train(
@@ -258,7 +260,9 @@ def _evaluate_task(spec: Any, preset_dict: dict, episodes: int, backend: str) ->
     import torch
 
     from pamerge.evaluate import evaluate
+    from pamerge.interrupt import redeliver_swallowed
 
+    redeliver_swallowed()
     torch.set_num_threads(1)  # as training: one thread, the same numbers on every worker
     return evaluate(
         [spec], Preset.from_dict(preset_dict), episodes, backend=backend, progress=False
