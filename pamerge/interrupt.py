@@ -138,7 +138,7 @@ def worker_init() -> None:
     it exits with 143, quietly (``multiprocessing`` prints no traceback for a ``SystemExit``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _raise_terminated)
-    sys.unraisablehook = _redeliver
+    redeliver_swallowed()
 
 
 @contextmanager
