@@ -13,7 +13,7 @@ import pytest
 
 from pamerge.config import PRESETS, Preset
 from pamerge.pretrained import PRETRAINED_DIR, load_evaluation, run_dirs
-from pamerge.pretrained.replication import ALGOS, replication
+from pamerge.pretrained.replication import ALGOS, candidate, replication
 
 FOLDER = PRETRAINED_DIR / "paper" / "replication"
 FILES = {"policy.pt", "best.pt", "metrics.csv", "validation.csv", "config.json"}
@@ -104,27 +104,50 @@ def test_validation20_trains_the_same_runs_again_with_20_validation_scenarios() 
     assert set(shipped["runs"]) == {f"{r.parent.name}/{r.name}" for r in runs}
 
 
-def test_the_huber_candidate_differs_from_the_replication_in_its_td_loss_only() -> None:
-    folder = PRETRAINED_DIR / "paper" / "candidates" / "huber"
-    runs = sorted(folder.glob("pa-qmix/seed*"))
+CANDIDATES = PRETRAINED_DIR / "paper" / "candidates"
+# what each shipped candidate changes against the replication, by name: a new candidate must say it here
+CHANGES = {
+    "huber": {"train.td_loss": "huber"},
+    "target500": {"train.target_update_updates": 500, "train.validation_episodes": 20},
+}
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in CANDIDATES.iterdir() if p.is_dir()))
+def test_a_candidate_changes_what_it_names_on_three_seeds_or_more(name: str) -> None:
+    folder = CANDIDATES / name
+    runs = sorted(folder.glob("*/seed*"))
     assert len(runs) >= 3, "a candidate is measured on three seeds or more"
     evaluation = json.loads((folder / "evaluation.json").read_text())
     assert evaluation["config"]["seeds"] == [10**9, 10**9 + 99]
     for run in runs:
         assert {p.name for p in run.iterdir()} == FILES, run
-        config = json.loads((run / "config.json").read_text())
-        first = json.loads((FOLDER / "pa-qmix" / run.name / "config.json").read_text())
-        assert config["preset"]["train"]["td_loss"] == "huber"
-        config["preset"]["train"]["td_loss"] = "mse"
-        config["preset"]["name"] = first["preset"]["name"]
-        assert config == first, run
-        for label, kind in (("pa-qmix-huber", "best.pt"), ("pa-qmix-huber-final", "policy.pt")):
+        for label, kind in (
+            (f"{run.parent.name}-{name}", "best.pt"),
+            (f"{run.parent.name}-{name}-final", "policy.pt"),
+        ):
             rows = [
                 r
                 for r in evaluation["episodes"][label]
-                if r["source"].endswith(f"{run.name}/{kind}")
+                if r["source"].endswith(f"{name}/{run.parent.name}/{run.name}/{kind}")
             ]
             assert len(rows) == 100, (run, label)
+    record = candidate(folder)
+    assert record["changes"] == CHANGES[name]
+    assert set(record["runs"]) == {f"{r.parent.name}/{r.name}" for r in runs}
+    labels = record["summary"]["labels"]
+    for pair, test in record["summary"]["tests"].items():
+        theirs = pair.split(" vs ")[1]
+        assert test["collisions"]["n_a"] == len(runs), pair
+        assert test["collisions"]["n_b"] == labels[theirs]["collisions"]["n"], pair
+    assert {"pa-qmix", "pa-qmix-final"} <= {p.split(" vs ")[1] for p in record["summary"]["tests"]}
+
+
+def test_a_candidate_needs_the_replications_scenarios(tmp_path) -> None:
+    evaluation = json.loads((CANDIDATES / "huber" / "evaluation.json").read_text())
+    evaluation["config"]["seeds"] = [10**9, 10**9 + 49]
+    (tmp_path / "evaluation.json").write_text(json.dumps(evaluation))
+    with pytest.raises(ValueError, match="other scenarios"):
+        candidate(tmp_path, FOLDER)
 
 
 def test_replication_needs_the_same_scenarios(tmp_path) -> None:

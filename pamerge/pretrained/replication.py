@@ -20,9 +20,15 @@ trained with Table I's constant learning rate on the same scenarios (``table1.js
   from the run's generator, so training is the same, which is checked: ``same_training``, every
   ``metrics.csv`` column both runs logged, but the wall time, equal). Per run
   :func:`pamerge.validation.settled` on both validation sets and the episode of each ``best.pt``; the
-  count settled; and, from
-  ``validation20/evaluation.json`` (label ``<algo>-val20``: the ``best.pt`` chosen on 20 scenarios, on
-  the same held-out scenarios), the seed-level summary with ``final_within_best`` for those seeds.
+  count settled; and, from ``validation20/evaluation.json`` (label ``<algo>-val20``: the ``best.pt``
+  chosen on 20 scenarios, on the same held-out scenarios), the seed-level summary with
+  ``final_within_best`` for those seeds (``within`` is ``None`` for a single seed: no interval).
+
+A candidate change to the preset (``paper/candidates/<name>/``: runs ``<algo>/seed<S>/`` and their
+held-out ``evaluation.json``, labels ``<algo>-<name>`` for ``best.pt`` and ``<algo>-<name>-final``) is read
+against the replication by :func:`candidate`::
+
+    python -m pamerge.pretrained.replication pamerge/pretrained/paper/candidates/huber
 
 Nothing is run: it is arithmetic on the shipped files, so the test suite recomputes it.
 """
@@ -137,7 +143,8 @@ def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
             "best_low": best["low"],
             "best_high": best["high"],
             "final_mean": final["mean"],
-            "within": bool(best["low"] <= final["mean"] <= best["high"]),
+            # one seed has no interval: no verdict
+            "within": bool(best["low"] <= final["mean"] <= best["high"]) if best["n"] > 1 else None,
         }
     return {
         "runs": runs,
@@ -209,11 +216,143 @@ def replication(folder: Path | str) -> dict[str, Any]:
     return record
 
 
+def _changes(config: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    """``{"section.field": value}`` for each preset setting in which ``config`` differs from ``base``
+    (two runs' ``config.json``; the preset's name and anything outside the preset must agree)."""
+    a, b = dict(config), dict(base)
+    pa, pb = dict(a.pop("preset")), dict(b.pop("preset"))
+    pa.pop("name"), pb.pop("name")
+    if a != b or set(pa) != set(pb):
+        raise ValueError(f"the runs differ outside their preset: {a} and {b}")
+    return {
+        f"{section}.{key}": value
+        for section in pa
+        for key, value in pa[section].items()
+        if pb[section].get(key) != value
+    }
+
+
+def candidate(folder: Path | str, replication_folder: Path | str | None = None) -> dict[str, Any]:
+    """A candidate change at the paper preset against the replication (``replication_folder``, by
+    default ``paper/replication/`` beside ``paper/candidates/``): ``folder`` holds runs
+    ``<algo>/seed<S>/`` and ``evaluation.json`` on the replication's held-out scenarios, labels
+    ``<algo>-<name>`` (``best.pt``) and ``<algo>-<name>-final`` (``policy.pt``), ``name`` the folder's.
+
+    * ``changes``: the preset settings the candidate's runs change against the replication's run of the
+      same seed (the same in every run, else ``ValueError``);
+    * ``runs``: per run, :func:`pamerge.validation.settled` on its own checks and on the replication
+      run's checks with as many validation scenarios (the ``validation20/`` run where the candidate
+      validated on 20; ``None`` where the replication has no such run), and the training collisions of
+      the last 200 episodes of both;
+    * ``settled``: how many runs settle, the candidate's and the same seeds' in the replication;
+    * ``summary``: :func:`pamerge.stats.seed_summary` of the candidate's two labels beside the
+      replication's (all its seeds), with the tests candidate − replication per checkpoint kind; where
+      the candidate validated on 20 scenarios, also its ``best.pt`` against the ``best.pt`` the
+      ``validation20/`` runs chose on 20 (label ``<algo>-val20``).
+    """
+    folder = Path(folder)
+    name = folder.name
+    reference = (
+        Path(replication_folder)
+        if replication_folder is not None
+        else folder.parent.parent / "replication"
+    )
+    evaluation = json.loads((folder / "evaluation.json").read_text())
+    base_eval = json.loads((reference / "evaluation.json").read_text())
+    if evaluation["config"]["seeds"] != base_eval["config"]["seeds"]:
+        raise ValueError(
+            f"{folder / 'evaluation.json'} ran other scenarios ({evaluation['config']['seeds']}) than "
+            f"{reference / 'evaluation.json'} ({base_eval['config']['seeds']}); compare runs on the "
+            "same held-out scenarios"
+        )
+    changes: dict[str, Any] | None = None
+    runs: dict[str, Any] = {}
+    algos = [a for a in ALGOS if (folder / a).is_dir()]
+    for algo in algos:
+        for run in sorted((folder / algo).glob("seed*")):
+            config = read_config(run)
+            these = _changes(config, read_config(reference / algo / run.name))
+            if changes is None:
+                changes = these
+            elif these != changes:
+                raise ValueError(f"{run} changes {these}, the candidate's other runs {changes}")
+            n_validation = config["preset"]["train"]["validation_episodes"]
+            base = next(
+                (
+                    b
+                    for b in (
+                        reference / algo / run.name,
+                        reference / "validation20" / algo / run.name,
+                    )
+                    if (b / "config.json").is_file()
+                    and read_config(b)["preset"]["train"]["validation_episodes"] == n_validation
+                ),
+                None,
+            )
+            m = read_metrics(run)
+            episodes = len(m["episode"])
+            runs[f"{algo}/{run.name}"] = {
+                "settled": settled(read_csv(run / "validation.csv"), episodes),
+                "baseline_settled": None
+                if base is None
+                else settled(read_csv(base / "validation.csv"), episodes),
+                "validation_episodes": n_validation,
+                "last_200_collisions": float(np.mean(m["collisions"][-200:])),
+                "baseline_last_200_collisions": float(
+                    np.mean(read_metrics(reference / algo / run.name)["collisions"][-200:])
+                ),
+            }
+    if not runs:
+        raise ValueError(f"{folder} has no run (<algo>/seed<S>/)")
+    episodes = {**base_eval["episodes"], **evaluation["episodes"]}
+    pairs = [(f"{algo}-{name}{kind}", f"{algo}{kind}") for algo in algos for kind in ("", "-final")]
+    v20 = reference / "validation20" / "evaluation.json"
+    if v20.is_file() and {r["validation_episodes"] for r in runs.values()} == {20}:
+        # best.pt chosen on as many validation scenarios: the replication's seeds run again on 20
+        episodes.update(json.loads(v20.read_text())["episodes"])
+        pairs += [
+            (f"{algo}-{name}", f"{algo}-val20") for algo in algos if f"{algo}-val20" in episodes
+        ]
+    both = {"episodes": episodes}
+    summary = seed_summary(both, metrics=METRICS, compare_pairs=pairs)
+    keep = {label for pair in pairs for label in pair}
+    return {
+        "changes": changes,
+        "runs": runs,
+        "settled": {
+            who: {
+                a: sum(
+                    bool(r[key] and r[key]["settled"])
+                    for k, r in runs.items()
+                    if k.startswith(f"{a}/")
+                )
+                for a in algos
+            }
+            for who, key in (("candidate", "settled"), ("baseline", "baseline_settled"))
+        },
+        "summary": {
+            "labels": {k: v for k, v in summary["labels"].items() if k in keep},
+            "tests": summary["tests"],
+            "method": summary["method"],
+        },
+    }
+
+
 def main(argv: list[str]) -> int:
     if len(argv) != 1:
         print(__doc__.split("\n\n")[1], file=sys.stderr)
         return 2
     folder = Path(argv[0])
+    if folder.parent.name == "candidates":
+        record = candidate(folder)
+        print(f"{folder.name}: changes {record['changes']}; settled {record['settled']}")
+        for pair, test in record["summary"]["tests"].items():
+            c = test["collisions"]
+            print(
+                f"  {pair}: held-out collisions {c['diff']:+.3f} [{c['diff_low']:+.3f}, "
+                f"{c['diff_high']:+.3f}], permutation p {c['perm_p']:.2f}"
+            )
+        return 0
     record = replication(folder)
     (folder / "replication.json").write_text(json.dumps(record, indent=1) + "\n")
     within = {a: w["within"] for a, w in record["final_within_best"].items()}
