@@ -99,7 +99,19 @@ def _same_training(a: Path, b: Path) -> bool:
     )
 
 
-def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
+def _same_scenarios(a: Path, b: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Two evaluation results, read from ``a`` and ``b``, that ran the same held-out scenarios
+    (``ValueError`` naming both files and their scenarios otherwise)."""
+    ra, rb = (json.loads(path.read_text()) for path in (a, b))
+    if ra["config"]["seeds"] != rb["config"]["seeds"]:
+        raise ValueError(
+            f"{a} and {b} ran other scenarios ({ra['config']['seeds']} and {rb['config']['seeds']}); "
+            "compare runs on the same held-out scenarios"
+        )
+    return ra, rb
+
+
+def validation20(folder: Path) -> dict[str, Any]:
     """The ``validation20`` section of ``replication.json`` (see the module docstring)."""
     v20 = folder / "validation20"
     runs = {}
@@ -114,12 +126,7 @@ def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
                 "best_episode_5": best_episode(first),
                 "best_episode_20": best_episode(run),
             }
-    v_eval = json.loads((v20 / "evaluation.json").read_text())
-    if v_eval["config"]["seeds"] != evaluation["config"]["seeds"]:
-        raise ValueError(
-            f"validation20/evaluation.json ran other scenarios ({v_eval['config']['seeds']} and "
-            f"{evaluation['config']['seeds']}); compare runs on the same held-out scenarios"
-        )
+    v_eval, evaluation = _same_scenarios(v20 / "evaluation.json", folder / "evaluation.json")
     summary = seed_summary(v_eval, metrics=METRICS, compare_pairs=())
     within = {}
     for algo in ALGOS:
@@ -164,13 +171,7 @@ def validation20(folder: Path, evaluation: dict[str, Any]) -> dict[str, Any]:
 def replication(folder: Path | str) -> dict[str, Any]:
     """``replication.json`` of a folder laid out as ``paper/replication/`` (see the module docstring)."""
     folder = Path(folder)
-    evaluation = json.loads((folder / "evaluation.json").read_text())
-    table1 = json.loads((folder / "table1.json").read_text())
-    if evaluation["config"]["seeds"] != table1["config"]["seeds"]:
-        raise ValueError(
-            f"evaluation.json and table1.json ran other scenarios ({evaluation['config']['seeds']} and "
-            f"{table1['config']['seeds']}); compare runs on the same held-out scenarios"
-        )
+    evaluation, table1 = _same_scenarios(folder / "evaluation.json", folder / "table1.json")
     runs = {
         f"{algo}/{run.name}": run_record(run)
         for algo in ALGOS
@@ -212,7 +213,7 @@ def replication(folder: Path | str) -> dict[str, Any]:
         },
     }
     if (folder / "validation20").is_dir():
-        record["validation20"] = validation20(folder, evaluation)
+        record["validation20"] = validation20(folder)
     return record
 
 
@@ -257,14 +258,9 @@ def candidate(folder: Path | str, replication_folder: Path | str | None = None) 
         if replication_folder is not None
         else folder.parent.parent / "replication"
     )
-    evaluation = json.loads((folder / "evaluation.json").read_text())
-    base_eval = json.loads((reference / "evaluation.json").read_text())
-    if evaluation["config"]["seeds"] != base_eval["config"]["seeds"]:
-        raise ValueError(
-            f"{folder / 'evaluation.json'} ran other scenarios ({evaluation['config']['seeds']}) than "
-            f"{reference / 'evaluation.json'} ({base_eval['config']['seeds']}); compare runs on the "
-            "same held-out scenarios"
-        )
+    evaluation, base_eval = _same_scenarios(
+        folder / "evaluation.json", reference / "evaluation.json"
+    )
     changes: dict[str, Any] | None = None
     runs: dict[str, Any] = {}
     algos = [a for a in ALGOS if (folder / a).is_dir()]
