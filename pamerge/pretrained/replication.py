@@ -309,9 +309,9 @@ def candidate(folder: Path | str, replication_folder: Path | str | None = None) 
         pairs += [
             (f"{algo}-{name}", f"{algo}-val20") for algo in algos if f"{algo}-val20" in episodes
         ]
-    both = {"episodes": episodes}
-    summary = seed_summary(both, metrics=METRICS, compare_pairs=pairs)
     keep = {label for pair in pairs for label in pair}
+    both = {"episodes": {k: v for k, v in episodes.items() if k in keep}}  # no baselines' bootstrap
+    summary = seed_summary(both, metrics=METRICS, compare_pairs=pairs)
     return {
         "changes": changes,
         "runs": runs,
@@ -326,11 +326,7 @@ def candidate(folder: Path | str, replication_folder: Path | str | None = None) 
             }
             for who, key in (("candidate", "settled"), ("baseline", "baseline_settled"))
         },
-        "summary": {
-            "labels": {k: v for k, v in summary["labels"].items() if k in keep},
-            "tests": summary["tests"],
-            "method": summary["method"],
-        },
+        "summary": summary,
     }
 
 
