@@ -107,6 +107,7 @@ def test_validation20_trains_the_same_runs_again_with_20_validation_scenarios() 
 CANDIDATES = PRETRAINED_DIR / "paper" / "candidates"
 # what each shipped candidate changes against the replication, by name: a new candidate must say it here
 CHANGES = {
+    "collision1000": {"reward.collision": 1000.0, "train.validation_episodes": 20},
     "huber": {"train.td_loss": "huber"},
     "target500": {"train.target_update_updates": 500, "train.validation_episodes": 20},
 }
@@ -134,6 +135,8 @@ def test_a_candidate_changes_what_it_names_on_three_seeds_or_more(name: str) -> 
     record = candidate(folder)
     assert record["changes"] == CHANGES[name]
     assert set(record["runs"]) == {f"{r.parent.name}/{r.name}" for r in runs}
+    for r in record["runs"].values():  # shares of updates, from the runs' own metrics.csv
+        assert 0.0 <= r["last_200_clipped"] <= 1.0 and 0.0 <= r["baseline_last_200_clipped"] <= 1.0
     labels = record["summary"]["labels"]
     for pair, test in record["summary"]["tests"].items():
         theirs = pair.split(" vs ")[1]

@@ -243,8 +243,10 @@ def candidate(folder: Path | str, replication_folder: Path | str | None = None) 
       same seed (the same in every run, else ``ValueError``);
     * ``runs``: per run, :func:`pamerge.validation.settled` on its own checks and on the replication
       run's checks with as many validation scenarios (the ``validation20/`` run where the candidate
-      validated on 20; ``None`` where the replication has no such run), and the training collisions of
-      the last 200 episodes of both;
+      validated on 20; ``None`` where the replication has no such run), and over the last 200 training
+      episodes of both the collisions per episode (``last_200_collisions``) and the share of updates
+      whose gradient norm was clipped (``last_200_clipped``; ``baseline_`` before either: the same
+      seed's replication run);
     * ``settled``: how many runs settle, the candidate's and the same seeds' in the replication;
     * ``summary``: :func:`pamerge.stats.seed_summary` of the candidate's two labels beside the
       replication's (all its seeds), with the tests candidate − replication per checkpoint kind; where
@@ -285,18 +287,19 @@ def candidate(folder: Path | str, replication_folder: Path | str | None = None) 
                 ),
                 None,
             )
-            m = read_metrics(run)
-            episodes = len(m["episode"])
+            ours, theirs = read_metrics(run), read_metrics(reference / algo / run.name)
+            episodes = len(ours["episode"])
             runs[f"{algo}/{run.name}"] = {
                 "settled": settled(read_csv(run / "validation.csv"), episodes),
                 "baseline_settled": None
                 if base is None
                 else settled(read_csv(base / "validation.csv"), episodes),
                 "validation_episodes": n_validation,
-                "last_200_collisions": float(np.mean(m["collisions"][-200:])),
-                "baseline_last_200_collisions": float(
-                    np.mean(read_metrics(reference / algo / run.name)["collisions"][-200:])
-                ),
+                **{
+                    f"{who}last_200_{column}": float(np.nanmean(table[column][-200:]))
+                    for who, table in (("", ours), ("baseline_", theirs))
+                    for column in ("collisions", "clipped")
+                },
             }
     if not runs:
         raise ValueError(f"{folder} has no run (<algo>/seed<S>/)")
